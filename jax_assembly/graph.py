@@ -1,0 +1,87 @@
+"""k-nearest-neighbour graphs and edge features for one point set.
+
+All functions act on a single set (``x_NxD`` or ``x_NxCx3``); batch over parts
+or objects with ``jax.vmap``. Neighbour lists include the point itself (its
+distance is 0), as the reference DGCNN does.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .geometry import pairwise_sq_dists
+
+__all__ = [
+    "knn",
+    "knn_vectors",
+    "gather_neighbors",
+    "edge_features",
+    "edge_features_cross",
+    "edge_linear",
+]
+
+
+def knn(x_NxD, k, mask_N=None):
+    """Indices ``[N, k]`` of the ``k`` nearest points of every point (self included).
+
+    Exact (all pairwise squared distances, ``lax.top_k``). With a boolean
+    ``mask_N``, invalid points are never chosen as neighbours; if a set has fewer
+    than ``k`` valid points the nearest valid neighbour is repeated. Rows of
+    invalid query points are still filled with valid neighbours.
+    """
+    if x_NxD.ndim != 2:
+        raise ValueError(f"knn expects [N, D] points, got shape {list(x_NxD.shape)}; vmap over batches")
+    n = x_NxD.shape[0]
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in [1, N={n}], got {k}")
+    neg = -pairwise_sq_dists(x_NxD, x_NxD)
+    if mask_N is None:
+        return jax.lax.top_k(neg, k)[1]
+    neg = jnp.where(mask_N[None, :], neg, -jnp.inf)
+    vals, idx = jax.lax.top_k(neg, k)
+    # top_k ranks valid points first, so column 0 is valid whenever any point is.
+    return jnp.where(jnp.isfinite(vals), idx, idx[:, :1])
+
+
+def knn_vectors(x_NxCx3, k, mask_N=None):
+    """:func:`knn` on vector features flattened to ``C * 3`` coordinates."""
+    n = x_NxCx3.shape[0]
+    return knn(x_NxCx3.reshape(n, -1), k, mask_N)
+
+
+def gather_neighbors(x_Nx___, idx_Nxk):
+    """``x[idx]``: ``[N, k, ...]`` neighbour features."""
+    return jnp.take(x_Nx___, idx_Nxk, axis=0)
+
+
+def edge_features(x_NxCx3, idx_Nxk):
+    """DGCNN edge features ``[x_j - x_i, x_i]`` -> ``[N, k, 2C, 3]`` (vector layout).
+
+    Works for scalar features too if given as ``[N, C, 1]``.
+    """
+    xj = gather_neighbors(x_NxCx3, idx_Nxk)
+    xi = jnp.broadcast_to(x_NxCx3[:, None], xj.shape)
+    return jnp.concatenate([xj - xi, xi], axis=-2)
+
+
+def edge_features_cross(x_NxCx3, idx_Nxk):
+    """Edge features with the cross-product term ``[x_j - x_i, x_i, x_j x x_i]`` -> ``[N, k, 3C, 3]``."""
+    xj = gather_neighbors(x_NxCx3, idx_Nxk)
+    xi = jnp.broadcast_to(x_NxCx3[:, None], xj.shape)
+    return jnp.concatenate([xj - xi, xi, jnp.cross(xj, xi)], axis=-2)
+
+
+def edge_linear(w_Ox2C, x_NxCx3, idx_Nxk):
+    """``W @ edge_features(x, idx)`` computed without building the edge tensor first.
+
+    With ``W = [A | B]`` split over the two halves of the edge feature,
+    ``A (x_j - x_i) + B x_i = A x_j + (B - A) x_i``: both maps act on the ``N``
+    points, and only the ``O``-channel result is gathered. Returns ``[N, k, O, 3]``.
+    """
+    c = x_NxCx3.shape[-2]
+    if w_Ox2C.shape[-1] != 2 * c:
+        raise ValueError(f"edge weight expects {w_Ox2C.shape[-1]} = 2C input channels, C={c}")
+    a, b = w_Ox2C[:, :c], w_Ox2C[:, c:]
+    yj = jnp.einsum("oc,ncd->nod", a, x_NxCx3)
+    yi = jnp.einsum("oc,ncd->nod", b - a, x_NxCx3)
+    return gather_neighbors(yj, idx_Nxk) + yi[:, None]

@@ -1,0 +1,49 @@
+"""Equivariance-test helpers, shipped as API so downstream code can check its own layers."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .geometry import random_rotation
+
+__all__ = ["rotate_vectors", "equivariance_error", "invariance_error", "assert_equivariant", "assert_invariant"]
+
+
+def rotate_vectors(x_xCx3, Q_3x3):
+    """Rotate every 3-vector of a feature by ``Q`` (``v -> Q v``)."""
+    return jnp.einsum("ij,...j->...i", Q_3x3, x_xCx3)
+
+
+def equivariance_error(fn, x_xCx3, Q_3x3):
+    """``max |fn(Q x) - Q fn(x)|`` over all outputs (``fn`` returns one array or a tuple)."""
+    out = jax.tree_util.tree_leaves(fn(x_xCx3))
+    out_rot = jax.tree_util.tree_leaves(fn(rotate_vectors(x_xCx3, Q_3x3)))
+    return max(float(jnp.max(jnp.abs(r - rotate_vectors(o, Q_3x3)))) for o, r in zip(out, out_rot))
+
+
+def invariance_error(fn, x_xCx3, Q_3x3):
+    """``max |fn(Q x) - fn(x)|`` over all outputs."""
+    out = jax.tree_util.tree_leaves(fn(x_xCx3))
+    out_rot = jax.tree_util.tree_leaves(fn(rotate_vectors(x_xCx3, Q_3x3)))
+    return max(float(jnp.max(jnp.abs(r - o))) for o, r in zip(out, out_rot))
+
+
+def _check(err_fn, fn, x, key, num_rotations, atol, what):
+    fn = jax.jit(fn)
+    Qs = random_rotation(key, (num_rotations,))
+    errs = [err_fn(fn, x, Qs[i]) for i in range(num_rotations)]
+    worst = float(np.max(errs))
+    if not worst <= atol:
+        raise AssertionError(f"{what} error {worst:.3g} exceeds atol {atol:.3g} (over {num_rotations} rotations)")
+    return worst
+
+
+def assert_equivariant(fn, x_xCx3, key, num_rotations=4, atol=1e-5):
+    """Assert ``fn(Q x) == Q fn(x)`` within ``atol`` for Haar-random ``Q``; returns the worst error."""
+    return _check(equivariance_error, fn, x_xCx3, key, num_rotations, atol, "equivariance")
+
+
+def assert_invariant(fn, x_xCx3, key, num_rotations=4, atol=1e-5):
+    """Assert ``fn(Q x) == fn(x)`` within ``atol`` for Haar-random ``Q``; returns the worst error."""
+    return _check(invariance_error, fn, x_xCx3, key, num_rotations, atol, "invariance")

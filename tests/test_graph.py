@@ -1,0 +1,94 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax_assembly import graph
+
+
+def _knn_np(x, k, mask=None):
+    d = ((x[:, None] - x[None]) ** 2).sum(-1)
+    if mask is not None:
+        d[:, ~mask] = np.inf
+    return np.argsort(d, axis=1, kind="stable")[:, :k]
+
+
+def test_knn_matches_bruteforce():
+    rng = np.random.default_rng(0)
+    for n, d, k in [(100, 3, 20), (64, 63, 8), (30, 3, 30)]:
+        x = rng.normal(size=(n, d)).astype(np.float32)
+        idx = np.asarray(graph.knn(jnp.asarray(x), k))
+        ref = _knn_np(x.astype(np.float64), k)
+        # compare as sets per row (ties are measure-zero for continuous data)
+        assert np.array_equal(np.sort(idx, 1), np.sort(ref, 1))
+        assert np.all(idx[:, 0] == np.arange(n))  # self first
+
+
+def test_knn_mask_never_selects_padded_points():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(50, 3)).astype(np.float32)
+    mask = np.zeros(50, bool)
+    mask[rng.choice(50, 30, replace=False)] = True
+    idx = np.asarray(graph.knn(jnp.asarray(x), 10, jnp.asarray(mask)))
+    assert mask[idx].all()
+    ref = _knn_np(x.astype(np.float64), 10, mask)
+    assert np.array_equal(np.sort(idx[mask], 1), np.sort(ref[mask], 1))
+    # fewer valid points than k: still only valid neighbours
+    few = np.zeros(50, bool)
+    few[:3] = True
+    idx = np.asarray(graph.knn(jnp.asarray(x), 10, jnp.asarray(few)))
+    assert few[idx].all()
+
+
+def test_knn_vmaps_over_parts():
+    x = jax.random.normal(jax.random.PRNGKey(0), (4, 40, 3))
+    idx = jax.jit(jax.vmap(lambda p: graph.knn(p, 5)))(x)
+    for p in range(4):
+        np.testing.assert_array_equal(np.asarray(idx[p]), np.asarray(graph.knn(x[p], 5)))
+
+
+def test_knn_vectors_flattens():
+    x = jax.random.normal(jax.random.PRNGKey(1), (40, 7, 3))
+    np.testing.assert_array_equal(np.asarray(graph.knn_vectors(x, 6)), np.asarray(graph.knn(x.reshape(40, 21), 6)))
+
+
+def test_knn_rejects_bad_k():
+    with pytest.raises(ValueError, match="k must be"):
+        graph.knn(jnp.zeros((5, 3)), 6)
+
+
+def test_edge_features_layout_and_values():
+    x = jax.random.normal(jax.random.PRNGKey(2), (12, 4, 3))
+    idx = graph.knn_vectors(x, 5)
+    e = graph.edge_features(x, idx)
+    assert e.shape == (12, 5, 8, 3)
+    i, s = 3, 2
+    j = int(idx[i, s])
+    np.testing.assert_allclose(np.asarray(e[i, s, :4]), np.asarray(x[j] - x[i]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(e[i, s, 4:]), np.asarray(x[i]), atol=1e-6)
+    ec = graph.edge_features_cross(x, idx)
+    assert ec.shape == (12, 5, 12, 3)
+    np.testing.assert_allclose(np.asarray(ec[i, s, 8:]), np.cross(np.asarray(x[j]), np.asarray(x[i])), atol=1e-6)
+
+
+def test_edge_features_permutation_equivariant():
+    x = jax.random.normal(jax.random.PRNGKey(3), (30, 2, 3))
+    perm = np.random.default_rng(0).permutation(30)
+    e = graph.edge_features(x, graph.knn_vectors(x, 6))
+    ep = graph.edge_features(x[perm], graph.knn_vectors(x[perm], 6))
+    # permuting the points permutes the rows; neighbour order is by distance, so it is kept
+    np.testing.assert_allclose(np.asarray(ep), np.asarray(e[perm]), atol=1e-6)
+
+
+def test_edge_linear_equals_linear_of_edge_features():
+    k1, k2 = jax.random.split(jax.random.PRNGKey(4))
+    x = jax.random.normal(k1, (25, 5, 3))
+    w = jax.random.normal(k2, (7, 10))
+    idx = graph.knn_vectors(x, 8)
+    ref = jnp.einsum("oc,nkcd->nkod", w, graph.edge_features(x, idx))
+    out = graph.edge_linear(w, x, idx)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5)
+    # and its gradient
+    f1 = lambda x: jnp.sum(jnp.sin(graph.edge_linear(w, x, idx)))
+    f2 = lambda x: jnp.sum(jnp.sin(jnp.einsum("oc,nkcd->nkod", w, graph.edge_features(x, idx))))
+    np.testing.assert_allclose(np.asarray(jax.grad(f1)(x)), np.asarray(jax.grad(f2)(x)), atol=1e-4)

@@ -1,0 +1,151 @@
+"""SO(3) equivariance / invariance of every VN layer under Haar-random rotations (float32, atol 1e-5)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax_assembly import geometry as g
+from jax_assembly import testing as jt
+from jax_assembly import vn
+
+ATOL = 1e-5
+SEEDS = [0, 1, 2]
+
+
+def _feat(seed, shape):
+    # unit-scale, non-degenerate random features
+    return jax.random.normal(jax.random.PRNGKey(100 + seed), shape, jnp.float32)
+
+
+def _params(seed):
+    return jax.random.PRNGKey(seed)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_linear_equivariant(seed):
+    p = vn.linear_init(_params(seed), 8, 5)
+    x = _feat(seed, (64, 8, 3))
+    jt.assert_equivariant(lambda x: vn.linear_apply(p, x), x, jax.random.PRNGKey(seed), atol=ATOL)
+    assert vn.linear_apply(p, x).shape == (64, 5, 3)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("share", [False, True])
+def test_leaky_relu_equivariant(seed, share):
+    p = vn.leaky_relu_init(_params(seed), 6, share=share)
+    x = _feat(seed, (64, 6, 3))
+    jt.assert_equivariant(lambda x: vn.leaky_relu_apply(p, x), x, jax.random.PRNGKey(seed), atol=ATOL)
+
+
+def test_leaky_relu_hand_computed():
+    x = jnp.array([[[1.0, 1.0, 0.0]]])
+    # d along +x: <x, d> > 0 -> passes unchanged
+    out = vn.directional_leaky_relu(x, jnp.array([[[1.0, 0.0, 0.0]]]), 0.2)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(x), atol=1e-6)
+    # d along -x: the x-component is removed, then mixed with 0.2 x
+    out = vn.directional_leaky_relu(x, jnp.array([[[-1.0, 0.0, 0.0]]]), 0.2)
+    np.testing.assert_allclose(np.asarray(out), [[[0.2, 1.0, 0.0]]], atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("mode", ["instance", "layer", "none"])
+def test_norm_equivariant(seed, mode):
+    p = vn.norm_init(7)
+    p = {"gamma": p["gamma"] * 1.5, "beta": p["beta"] + 0.3}
+    x = _feat(seed, (50, 7, 3))
+    jt.assert_equivariant(lambda x: vn.norm_apply(p, x, mode), x, jax.random.PRNGKey(seed), atol=ATOL)
+
+
+def test_instance_norm_standardises_norms_and_respects_mask():
+    p = vn.norm_init(4)
+    x = _feat(0, (30, 4, 3)) * jnp.arange(1, 5.0)[None, :, None]
+    y = vn.norm_apply(p, x, "instance")
+    # signed new norm: the projection of y on the direction of x
+    n = jnp.sum(y * x, -1) / jnp.linalg.norm(x, axis=-1)
+    np.testing.assert_allclose(np.asarray(jnp.mean(n, 0)), 0.0, atol=1e-4)  # beta = 0: signed norms centred
+    np.testing.assert_allclose(np.asarray(jnp.std(n, 0)), 1.0, atol=1e-3)
+    # masked statistics: garbage in padded rows does not change valid outputs
+    mask = jnp.arange(30) < 20
+    x2 = x.at[20:].set(1e3)
+    np.testing.assert_allclose(
+        np.asarray(vn.norm_apply(p, x2, "instance", mask)[:20]),
+        np.asarray(vn.norm_apply(p, x[:20], "instance")),
+        atol=1e-5,
+    )
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("share", [False, True])
+def test_block_equivariant(seed, share):
+    p = vn.block_init(_params(seed), 6, 9, share=share)
+    x = _feat(seed, (40, 10, 6, 3))  # points x neighbours x channels
+    jt.assert_equivariant(lambda x: vn.block_apply(p, x, "instance"), x, jax.random.PRNGKey(seed), atol=ATOL)
+    x1 = _feat(seed, (6, 3))
+    jt.assert_equivariant(lambda x: vn.block_apply(p, x, "layer"), x1, jax.random.PRNGKey(seed), atol=ATOL)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_pooling_equivariant(seed):
+    x = _feat(seed, (32, 5, 3))
+    mask = jnp.arange(32) < 20
+    key = jax.random.PRNGKey(seed)
+    jt.assert_equivariant(lambda x: vn.mean_pool(x), x, key, atol=ATOL)
+    jt.assert_equivariant(lambda x: vn.mean_pool(x, mask=mask), x, key, atol=ATOL)
+    p = vn.max_pool_init(_params(seed), 5)
+    jt.assert_equivariant(lambda x: vn.max_pool_apply(p, x), x, key, atol=ATOL)
+    jt.assert_equivariant(lambda x: vn.max_pool_apply(p, x, mask=mask), x, key, atol=ATOL)
+
+
+def test_pooling_masks():
+    x = _feat(0, (10, 2, 3))
+    mask = jnp.arange(10) < 4
+    np.testing.assert_allclose(np.asarray(vn.mean_pool(x, mask=mask)), np.asarray(x[:4].mean(0)), atol=1e-6)
+    p = vn.max_pool_init(_params(0), 2)
+    out = vn.max_pool_apply(p, x.at[4:].set(1e3), mask=mask)
+    ref = vn.max_pool_apply(p, x[:4])
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-6)
+    # each pooled vector is one of the inputs
+    for c in range(2):
+        assert np.min(np.abs(np.asarray(x[:4, c]) - np.asarray(out[c])).sum(-1)) < 1e-6
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_std_feature_invariant_and_frame_equivariant(seed):
+    p = vn.std_feature_init(_params(seed), 16)
+    x = _feat(seed, (16, 3))
+    key = jax.random.PRNGKey(seed)
+    jt.assert_invariant(lambda x: vn.std_feature_apply(p, x)[0], x, key, atol=ATOL)
+    jt.assert_equivariant(lambda x: vn.std_feature_apply(p, x)[1], x, key, atol=ATOL)
+    # per-point version with instance norm
+    xp = _feat(seed, (30, 16, 3))
+    jt.assert_invariant(lambda x: vn.std_feature_apply(p, x, "instance")[0], xp, key, atol=ATOL)
+    inv, frame = vn.std_feature_apply(p, x)
+    assert inv.shape == (16, 3) and frame.shape == (3, 3)
+
+
+def test_invariant_norms():
+    x = _feat(0, (20, 4, 3))
+    jt.assert_invariant(vn.invariant_norms, x, jax.random.PRNGKey(0), atol=ATOL)
+
+
+def test_helpers_detect_broken_equivariance():
+    # a bias breaks equivariance: the helper must notice
+    p = vn.linear_init(_params(0), 4, 4)
+    x = _feat(0, (10, 4, 3))
+    with pytest.raises(AssertionError, match="equivariance"):
+        jt.assert_equivariant(lambda x: vn.linear_apply(p, x) + 0.1, x, jax.random.PRNGKey(0), atol=ATOL)
+
+
+def test_gradients_finite_at_zero_input():
+    p = vn.block_init(_params(0), 3, 4)
+    x = jnp.zeros((10, 3, 3))
+    gr = jax.grad(lambda p: jnp.sum(vn.block_apply(p, x, "instance") ** 2))(p)
+    assert all(np.all(np.isfinite(np.asarray(l))) for l in jax.tree_util.tree_leaves(gr))
+
+
+def test_wrong_channel_count_is_a_clear_error():
+    p = vn.linear_init(_params(0), 4, 4)
+    with pytest.raises(ValueError, match="vector channels"):
+        vn.linear_apply(p, jnp.zeros((10, 5, 3)))
+    with pytest.raises(ValueError, match="norm mode"):
+        vn.norm_apply(vn.norm_init(4), jnp.zeros((10, 4, 3)), "batch")
