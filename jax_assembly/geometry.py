@@ -54,7 +54,7 @@ def safe_norm(x, axis=-1, keepdims=False, eps=1e-12):
     return jnp.sqrt(jnp.sum(x * x, axis=axis, keepdims=keepdims) + eps)
 
 
-def _normalize(v, eps=1e-8):
+def _normalize(v, eps=1e-12):
     return v / safe_norm(v, keepdims=True, eps=eps)
 
 

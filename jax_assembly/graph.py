@@ -71,17 +71,22 @@ def edge_features_cross(x_NxCx3, idx_Nxk):
     return jnp.concatenate([xj - xi, xi, jnp.cross(xj, xi)], axis=-2)
 
 
-def edge_linear(w_Ox2C, x_NxCx3, idx_Nxk):
+def edge_linear(w_Ox2C, x_NxCx3, idx_Nxk, vec_axis=-1):
     """``W @ edge_features(x, idx)`` computed without building the edge tensor first.
 
     With ``W = [A | B]`` split over the two halves of the edge feature,
     ``A (x_j - x_i) + B x_i = A x_j + (B - A) x_i``: both maps act on the ``N``
-    points, and only the ``O``-channel result is gathered. Returns ``[N, k, O, 3]``.
+    points, and only the ``O``-channel result is gathered. Returns ``[N, k, O, 3]``
+    (``[N, k, 3, O]`` for the channels-last layout ``vec_axis=-2``).
     """
-    c = x_NxCx3.shape[-2]
+    chan = -2 if vec_axis == -1 else -1
+    c = x_NxCx3.shape[chan]
     if w_Ox2C.shape[-1] != 2 * c:
         raise ValueError(f"edge weight expects {w_Ox2C.shape[-1]} = 2C input channels, C={c}")
     a, b = w_Ox2C[:, :c], w_Ox2C[:, c:]
-    yj = jnp.einsum("oc,ncd->nod", a, x_NxCx3)
-    yi = jnp.einsum("oc,ncd->nod", b - a, x_NxCx3)
+    if vec_axis == -1:
+        yj = jnp.einsum("oc,ncd->nod", a, x_NxCx3)
+        yi = jnp.einsum("oc,ncd->nod", b - a, x_NxCx3)
+    else:
+        yj, yi = x_NxCx3 @ a.T, x_NxCx3 @ (b - a).T
     return gather_neighbors(yj, idx_Nxk) + yi[:, None]

@@ -9,17 +9,28 @@ satisfies ``f(x @ Q.T) == f(x) @ Q.T`` (equivariance) or ``f(x @ Q.T) == f(x)``
 Each layer is an ``*_init(key, ...) -> params`` / ``*_apply(params, x, ...)``
 pair; params are plain dicts of ``jnp`` arrays.
 
+Layout
+------
+The default layout has the vector axis last (``x_NxCx3``, ``vec_axis=-1``).
+Every apply function also takes ``vec_axis=-2`` for the channels-last layout
+``x_Nx3xC``, which XLA's CPU backend runs several times faster (channel mixing
+is then a plain matmul over the contiguous last axis); the encoder uses it
+internally. Both layouts compute the same function, which the tests check.
+
 Normalisation
 -------------
-:func:`norm_apply` is a *stateless* vector-norm normalisation: the norms
-``|x_c|`` are standardised with statistics of the sample itself (over points for
-``mode='instance'``, over channels for ``mode='layer'``), then an affine map
-per channel is applied and the vectors are rescaled to the new norms. It is
-equivariant for the same reason VN batch-norm is (norms are invariant), but it
-carries no running averages: a part's features never depend on the other
-samples of a batch (padded parts cannot pollute statistics), inference and
-training compute the same function, and the train state has no extra
-collection to thread, resume or shard.
+:func:`norm_apply` is a *stateless* vector-norm normalisation with statistics
+of the sample itself (over its points for ``instance*`` modes, over channels for
+``layer*`` modes). It is equivariant for the same reason VN batch-norm is
+(norms are invariant), but it carries no running averages: a part's features
+never depend on the other samples of a batch (padded parts cannot pollute
+statistics), inference and training compute the same function, and the train
+state has no extra collection to thread, resume or shard. The ``*_rms`` modes
+(the model's default) only rescale each channel by the RMS of its norms;
+the standardising modes reproduce VN batch-norm's affine map of the norms,
+which turns near-zero vectors (direction = rounding noise) into unit-size ones
+and, through a deep stack, amplifies float32 equivariance error ~1000x
+(measured: 9e-3 vs 9e-6 relative after six layers at 512 points).
 """
 from __future__ import annotations
 
@@ -42,7 +53,7 @@ __all__ = [
 ]
 
 EPS = 1e-6
-NORM_MODES = ("instance", "layer", "none")
+NORM_MODES = ("instance", "layer", "instance_rms", "layer_rms", "none")
 
 
 def _uniform(key, shape, fan_in):
@@ -50,12 +61,29 @@ def _uniform(key, shape, fan_in):
     return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
 
 
-def _check_vn(x, c=None, name="vector feature"):
-    check_last_dims(x, (3,), name)
-    if jnp.ndim(x) < 2:
-        raise ValueError(f"{name} must have shape [..., C, 3], got {list(jnp.shape(x))}")
-    if c is not None and jnp.shape(x)[-2] != c:
-        raise ValueError(f"{name} has {jnp.shape(x)[-2]} vector channels, layer expects {c}")
+def _chan_axis(vec_axis):
+    if vec_axis == -1:
+        return -2
+    if vec_axis == -2:
+        return -1
+    raise ValueError(f"vec_axis must be -1 ([..., C, 3]) or -2 ([..., 3, C]), got {vec_axis}")
+
+
+def _check_vn(x, c=None, name="vector feature", vec_axis=-1):
+    chan = _chan_axis(vec_axis)
+    shape = list(jnp.shape(x))
+    want = "[..., C, 3]" if vec_axis == -1 else "[..., 3, C]"
+    if len(shape) < 2 or shape[vec_axis] != 3:
+        raise ValueError(f"{name} must have shape {want}, got {shape}")
+    if c is not None and shape[chan] != c:
+        raise ValueError(f"{name} has {shape[chan]} vector channels, layer expects {c}")
+
+
+def _mix(w, x, vec_axis):
+    """Channel mixing ``y_o = sum_c w[o, c] x_c`` in either layout."""
+    if vec_axis == -1:
+        return jnp.einsum("oc,...cd->...od", w, x)
+    return x @ w.T
 
 
 # ----------------------------------------------------------------------------- linear
@@ -64,25 +92,26 @@ def linear_init(key, c_in, c_out):
     return {"w": _uniform(key, (c_out, c_in), c_in)}
 
 
-def linear_apply(params, x_xCx3):
+def linear_apply(params, x_xCx3, vec_axis=-1):
     """``y_o = sum_c W[o, c] x_c`` -> ``[..., c_out, 3]``."""
     w = params["w"]
-    _check_vn(x_xCx3, w.shape[1])
-    return jnp.einsum("oc,...cd->...od", w, x_xCx3)
+    _check_vn(x_xCx3, w.shape[1], vec_axis=vec_axis)
+    return _mix(w, x_xCx3, vec_axis)
 
 
 # ----------------------------------------------------------------------------- leaky relu
-def directional_leaky_relu(x_xCx3, d_xDx3, negative_slope=0.2):
+def directional_leaky_relu(x_xCx3, d_xDx3, negative_slope=0.2, vec_axis=-1):
     """VN leaky ReLU of ``x`` against learned directions ``d`` (``D == C`` or ``D == 1``).
 
     Where ``<x, d> >= 0`` the vector passes; otherwise its component along ``d`` is
-    removed; the result is mixed with ``negative_slope * x``.
+    removed; the result is mixed with ``negative_slope * x``. Computed as
+    ``x - (1 - slope) * min(<x, d>, 0) / (|d|^2 + eps) * d``, which is the same
+    function with one multiply-add per element.
     """
-    dot = jnp.sum(x_xCx3 * d_xDx3, axis=-1, keepdims=True)
-    d_sq = jnp.sum(d_xDx3 * d_xDx3, axis=-1, keepdims=True)
-    proj = x_xCx3 - (dot / (d_sq + EPS)) * d_xDx3
-    relu = jnp.where(dot >= 0, x_xCx3, proj)
-    return negative_slope * x_xCx3 + (1.0 - negative_slope) * relu
+    dot = jnp.sum(x_xCx3 * d_xDx3, axis=vec_axis, keepdims=True)
+    d_sq = jnp.sum(d_xDx3 * d_xDx3, axis=vec_axis, keepdims=True)
+    coef = (1.0 - negative_slope) * jnp.minimum(dot, 0.0) / (d_sq + EPS)
+    return x_xCx3 - coef * d_xDx3
 
 
 def leaky_relu_init(key, c, share=False):
@@ -90,10 +119,10 @@ def leaky_relu_init(key, c, share=False):
     return {"dir": _uniform(key, (1 if share else c, c), c)}
 
 
-def leaky_relu_apply(params, x_xCx3, negative_slope=0.2):
+def leaky_relu_apply(params, x_xCx3, negative_slope=0.2, vec_axis=-1):
     """Standalone VN leaky ReLU: directions ``d = U x`` from the layer input itself."""
-    d = jnp.einsum("oc,...cd->...od", params["dir"], x_xCx3)
-    return directional_leaky_relu(x_xCx3, d, negative_slope)
+    d = _mix(params["dir"], x_xCx3, vec_axis)
+    return directional_leaky_relu(x_xCx3, d, negative_slope, vec_axis)
 
 
 # ----------------------------------------------------------------------------- norm
@@ -102,39 +131,53 @@ def norm_init(c):
     return {"gamma": jnp.ones((c,), jnp.float32), "beta": jnp.zeros((c,), jnp.float32)}
 
 
-def norm_apply(params, x_xCx3, mode="instance", mask=None):
+def norm_apply(params, x_xCx3, mode="instance", mask=None, vec_axis=-1):
     """Stateless vector-norm normalisation (see the module docstring).
 
-    ``mode='instance'``: statistics per channel over all leading axes (the points,
-    and neighbours, of one sample); ``mask`` (boolean, shape = the first leading
-    axes of ``x``) excludes padded points from the statistics.
-    ``mode='layer'``: statistics over the channels at every leading position.
-    ``mode='none'``: identity.
+    Modes (statistics of the vector norms ``n_c = |x_c|``):
+
+    * ``'instance'``: per channel over all leading axes (the points, and
+      neighbours, of one sample); the norms are standardised, ``gamma * (n - mean) / std + beta``,
+      and the vectors rescaled to them (VN batch-norm's map, with per-sample statistics);
+    * ``'layer'``: the same with statistics over the channels at every leading position;
+    * ``'instance_rms'`` / ``'layer_rms'``: scale only, ``x * gamma / rms(n)``. A pure
+      per-channel rescaling, so it never turns a near-zero vector (whose direction is
+      rounding noise) into a unit-size one: float32 equivariance errors stay at the
+      level of the inputs' instead of being amplified through deep stacks;
+    * ``'none'``: identity.
+
+    ``mask`` (boolean, shape = the first leading axes of ``x``) excludes padded
+    points from ``instance*`` statistics.
     """
     if mode not in NORM_MODES:
         raise ValueError(f"unknown norm mode {mode!r}; expected one of {NORM_MODES}")
     if mode == "none":
         return x_xCx3
-    _check_vn(x_xCx3)
-    n = jnp.sqrt(jnp.sum(x_xCx3 * x_xCx3, axis=-1) + EPS * EPS)  # [..., C]
-    if mode == "instance":
-        if n.ndim < 2:
+    _check_vn(x_xCx3, vec_axis=vec_axis)
+    sq = jnp.sum(x_xCx3 * x_xCx3, axis=vec_axis)  # [..., C] in both layouts
+    rms_only = mode.endswith("_rms")
+    if mode.startswith("instance"):
+        if sq.ndim < 2:
             raise ValueError("instance norm needs at least one leading (point) axis")
-        axes = tuple(range(n.ndim - 1))
-        if mask is None:
-            mean = jnp.mean(n, axis=axes)
-            var = jnp.mean(jnp.square(n - mean), axis=axes)
-        else:
-            m = mask.reshape(mask.shape + (1,) * (n.ndim - mask.ndim)).astype(n.dtype)
-            m = jnp.broadcast_to(m, n.shape)
-            cnt = jnp.maximum(jnp.sum(m, axis=axes), 1.0)
-            mean = jnp.sum(n * m, axis=axes) / cnt
-            var = jnp.sum(jnp.square(n - mean) * m, axis=axes) / cnt
-    else:  # layer
-        mean = jnp.mean(n, axis=-1, keepdims=True)
-        var = jnp.mean(jnp.square(n - mean), axis=-1, keepdims=True)
+        axes = tuple(range(sq.ndim - 1))
+        keep = False
+    else:
+        axes, keep = (-1,), True
+    if mask is not None and mode.startswith("instance"):
+        m = mask.reshape(mask.shape + (1,) * (sq.ndim - mask.ndim)).astype(sq.dtype)
+        m = jnp.broadcast_to(m, sq.shape)
+        cnt = jnp.maximum(jnp.sum(m, axis=axes), 1.0)
+        mean_of = lambda v: jnp.sum(v * m, axis=axes) / cnt
+    else:
+        mean_of = lambda v: jnp.mean(v, axis=axes, keepdims=keep)
+    if rms_only:
+        scale = params["gamma"] * jax.lax.rsqrt(mean_of(sq) + 1e-5)
+        return x_xCx3 * jnp.expand_dims(scale, vec_axis)
+    n = jnp.sqrt(sq + EPS * EPS)
+    mean = mean_of(n)
+    var = mean_of(jnp.square(n - mean))
     n_new = (n - mean) * jax.lax.rsqrt(var + 1e-5) * params["gamma"] + params["beta"]
-    return x_xCx3 * (n_new / n)[..., None]
+    return x_xCx3 * jnp.expand_dims(n_new / n, vec_axis)
 
 
 # ----------------------------------------------------------------------------- block
@@ -151,18 +194,18 @@ def block_init(key, c_in, c_out, share=False, norm=True):
     return p
 
 
-def block_apply(params, x_xCx3, norm_mode="instance", mask=None, negative_slope=0.2):
+def block_apply(params, x_xCx3, norm_mode="instance", mask=None, negative_slope=0.2, vec_axis=-1):
     """``leaky(norm(W x), U x)`` -> ``[..., c_out, 3]``."""
-    y = linear_apply(params["lin"], x_xCx3)
+    y = linear_apply(params["lin"], x_xCx3, vec_axis)
     if "norm" in params:
-        y = norm_apply(params["norm"], y, norm_mode, mask)
-    d = linear_apply(params["dir"], x_xCx3)
-    return directional_leaky_relu(y, d, negative_slope)
+        y = norm_apply(params["norm"], y, norm_mode, mask, vec_axis)
+    d = _mix(params["dir"]["w"], x_xCx3, vec_axis)
+    return directional_leaky_relu(y, d, negative_slope, vec_axis)
 
 
 # ----------------------------------------------------------------------------- pooling
 def mean_pool(x_xNxCx3, axis=-3, mask=None):
-    """Mean over ``axis`` (default: the point axis of ``[..., N, C, 3]``).
+    """Mean over ``axis`` (default: the point axis of ``[..., N, C, 3]`` or ``[..., N, 3, C]``).
 
     ``mask`` (boolean, shape of ``x`` up to and including ``axis``) excludes padded entries.
     """
@@ -178,17 +221,17 @@ def max_pool_init(key, c):
     return {"dir": _uniform(key, (c, c), c)}
 
 
-def max_pool_apply(params, x_xNxCx3, axis=-3, mask=None):
+def max_pool_apply(params, x_xNxCx3, axis=-3, mask=None, vec_axis=-1):
     """VN max pooling: per channel, keep the vector with the largest projection
     onto its learned direction ``d = U x`` (an equivariant choice)."""
     axis = axis % x_xNxCx3.ndim
-    d = jnp.einsum("oc,...cd->...od", params["dir"], x_xNxCx3)
-    score = jnp.sum(x_xNxCx3 * d, axis=-1)  # [..., N, C]
+    d = _mix(params["dir"], x_xNxCx3, vec_axis)
+    score = jnp.sum(x_xNxCx3 * d, axis=vec_axis)  # [..., N, C]
     if mask is not None:
         m = mask.reshape(mask.shape + (1,) * (score.ndim - mask.ndim))
         score = jnp.where(m, score, -jnp.inf)
     best = jnp.argmax(score, axis=axis)
-    idx = jnp.expand_dims(best, axis)[..., None]
+    idx = jnp.expand_dims(jnp.expand_dims(best, axis), vec_axis)
     return jnp.squeeze(jnp.take_along_axis(x_xNxCx3, idx, axis=axis), axis)
 
 
@@ -204,19 +247,23 @@ def std_feature_init(key, c):
     }
 
 
-def std_feature_apply(params, x_xCx3, norm_mode="layer", mask=None):
+def std_feature_apply(params, x_xCx3, norm_mode="layer", mask=None, vec_axis=-1):
     """Invariant features ``x @ Z^T`` (``[..., C, 3]``) and the learned frame ``Z`` (``[..., 3, 3]``).
 
     ``Z`` is three equivariant vectors predicted from ``x``; since both ``x`` and ``Z``
-    rotate the same way, ``x @ Z^T`` is SO(3)-invariant.
+    rotate the same way, ``x @ Z^T`` is SO(3)-invariant. With ``vec_axis=-2`` both
+    outputs come transposed (``[..., 3, C]``, frame vectors as columns).
     """
-    z = block_apply(params["b1"], x_xCx3, norm_mode, mask)
-    z = block_apply(params["b2"], z, norm_mode, mask)
-    frame = linear_apply(params["frame"], z)  # [..., 3, 3], rows are vectors
-    inv = jnp.einsum("...cd,...kd->...ck", x_xCx3, frame)
+    z = block_apply(params["b1"], x_xCx3, norm_mode, mask, vec_axis=vec_axis)
+    z = block_apply(params["b2"], z, norm_mode, mask, vec_axis=vec_axis)
+    frame = linear_apply(params["frame"], z, vec_axis)
+    if vec_axis == -1:  # frame rows are the vectors
+        inv = jnp.einsum("...cd,...kd->...ck", x_xCx3, frame)
+    else:  # frame columns are the vectors
+        inv = jnp.einsum("...dc,...dk->...kc", x_xCx3, frame)
     return inv, frame
 
 
-def invariant_norms(x_xCx3):
+def invariant_norms(x_xCx3, vec_axis=-1):
     """SO(3)-invariant vector norms ``[..., C]`` (finite gradient at zero)."""
-    return jnp.sqrt(jnp.sum(x_xCx3 * x_xCx3, axis=-1) + EPS * EPS)
+    return jnp.sqrt(jnp.sum(x_xCx3 * x_xCx3, axis=vec_axis) + EPS * EPS)

@@ -48,7 +48,7 @@ def test_leaky_relu_hand_computed():
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("mode", ["instance", "layer", "none"])
+@pytest.mark.parametrize("mode", vn.NORM_MODES)
 def test_norm_equivariant(seed, mode):
     p = vn.norm_init(7)
     p = {"gamma": p["gamma"] * 1.5, "beta": p["beta"] + 0.3}
@@ -74,14 +74,56 @@ def test_instance_norm_standardises_norms_and_respects_mask():
     )
 
 
+def test_rms_norm_is_a_per_channel_rescale():
+    p = {"gamma": jnp.array([1.0, 2.0, 0.5]), "beta": jnp.zeros(3)}
+    x = _feat(1, (40, 3, 3))
+    y = vn.norm_apply(p, x, "instance_rms")
+    rms = jnp.sqrt(jnp.mean(jnp.sum(y * y, -1), 0))
+    np.testing.assert_allclose(np.asarray(rms), [1.0, 2.0, 0.5], rtol=1e-4)
+    # directions unchanged, and small vectors stay small (no amplification)
+    ratio = jnp.linalg.norm(y, axis=-1) / jnp.linalg.norm(x, axis=-1)
+    np.testing.assert_allclose(np.asarray(ratio / ratio[:1]), 1.0, rtol=1e-5)
+    yl = vn.norm_apply(p, x, "layer_rms")
+    rms_l = jnp.sqrt(jnp.mean(jnp.sum(yl * yl, -1) / p["gamma"] ** 2, -1))
+    np.testing.assert_allclose(np.asarray(rms_l), 1.0, rtol=1e-4)
+
+
+def _to_last(x):
+    return jnp.swapaxes(x, -1, -2)
+
+
+@pytest.mark.parametrize("mode", vn.NORM_MODES)
+def test_channels_last_layout_computes_the_same(mode):
+    key = jax.random.PRNGKey(7)
+    p = vn.block_init(key, 6, 5)
+    x = _feat(3, (20, 4, 6, 3))
+    ref = vn.block_apply(p, x, mode)
+    out = vn.block_apply(p, _to_last(x), mode, vec_axis=-2)
+    np.testing.assert_allclose(np.asarray(_to_last(out)), np.asarray(ref), atol=1e-5)
+    q = vn.max_pool_init(key, 6)
+    np.testing.assert_allclose(np.asarray(_to_last(vn.max_pool_apply(q, _to_last(x[0]), vec_axis=-2))),
+                               np.asarray(vn.max_pool_apply(q, x[0])), atol=1e-6)
+    s = vn.std_feature_init(key, 6)
+    inv, frame = vn.std_feature_apply(s, x[0, 0], "layer")
+    inv2, frame2 = vn.std_feature_apply(s, _to_last(x[0, 0]), "layer", vec_axis=-2)
+    np.testing.assert_allclose(np.asarray(_to_last(inv2)), np.asarray(inv), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(_to_last(frame2)), np.asarray(frame), atol=1e-5)
+    with pytest.raises(ValueError, match="vec_axis"):
+        vn.linear_apply(p["lin"], x, vec_axis=0)
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("share", [False, True])
 def test_block_equivariant(seed, share):
     p = vn.block_init(_params(seed), 6, 9, share=share)
     x = _feat(seed, (40, 10, 6, 3))  # points x neighbours x channels
-    jt.assert_equivariant(lambda x: vn.block_apply(p, x, "instance"), x, jax.random.PRNGKey(seed), atol=ATOL)
+    for mode in ("instance", "instance_rms"):
+        jt.assert_equivariant(lambda x: vn.block_apply(p, x, mode), x, jax.random.PRNGKey(seed), atol=ATOL)
+        jt.assert_equivariant(lambda x: _to_last(vn.block_apply(p, _to_last(x), mode, vec_axis=-2)), x,
+                              jax.random.PRNGKey(seed), atol=ATOL)
     x1 = _feat(seed, (6, 3))
-    jt.assert_equivariant(lambda x: vn.block_apply(p, x, "layer"), x1, jax.random.PRNGKey(seed), atol=ATOL)
+    for mode in ("layer", "layer_rms"):
+        jt.assert_equivariant(lambda x: vn.block_apply(p, x, mode), x1, jax.random.PRNGKey(seed), atol=ATOL)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -1,0 +1,227 @@
+"""Configuration: frozen (hashable) dataclasses, usable as static jit arguments.
+
+A config file is a Python module with a ``get_config()`` returning a
+:class:`Config` (see ``configs/``). ``override(config, ["model.k=10", ...])``
+applies ``--set`` style overrides; unknown keys raise a ``KeyError`` that lists
+the valid ones.
+"""
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib.util
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Any, Optional, Tuple
+
+__all__ = [
+    "ModelConfig", "DataConfig", "LossConfig", "TrainConfig", "Config",
+    "default_config", "override", "to_dict", "from_dict", "load_config_file", "to_json",
+]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network architecture (paper sections 4.1-4.4)."""
+
+    encoder: str = "vn"              # "vn" (VN-DGCNN, equivariant) | "dgcnn" (plain baseline)
+    k: int = 20                      # neighbours per point, self included
+    edge_channels: int = 21          # vector channels of the edge convolutions (64 // 3)
+    feat_dim: int = 512              # channels of the last point-wise layer; F has 2 * feat_dim
+    norm: str = "instance_rms"       # VN norm of per-point layers (see jax_assembly.vn.norm_apply)
+    head_norm: str = "layer_rms"     # VN norm of per-part layers (std-feature head, VN pose head)
+    dgcnn_channels: int = 64         # baseline: scalar channels of the edge convolutions
+    corr: bool = True                # part correlation H_i (False: the "w/o Corr" ablation)
+    rot_head: str = "mlp"            # "mlp" (paper, not equivariant) | "vn" (exactly equivariant)
+    regressor_widths: Tuple[int, ...] = (512, 256)
+    head_hidden: int = 128
+    vn_head_channels: Tuple[int, ...] = (256, 64)
+    recon: bool = True               # canonical reconstruction decoder from G_i
+    recon_points: int = 512
+    recon_widths: Tuple[int, ...] = (512, 512)
+    te: bool = True                  # translation-embedding branch
+    adv: bool = True                 # discriminator on assembled point clouds
+    disc_widths: Tuple[int, ...] = (64, 128, 256)
+    disc_points: int = 1024          # points of the assembled shape the discriminator sees
+
+    @property
+    def f(self) -> int:
+        """Vector channels of F_i and H_i."""
+        return 2 * self.feat_dim
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Dataset location, generation (if missing) and sampling."""
+
+    task: str = "mating"             # "mating" (two-part) | "fracture" (multi-part)
+    root: str = "data/synthetic"     # dataset root (Breaking Bad layout)
+    subset: str = ""                 # subset folder; "" means the task name
+    generate: bool = True            # generate the synthetic benchmark if root/subset is missing
+    num_shapes: int = 120            # objects generated (train + val)
+    cuts_per_shape: int = 4          # samples per object
+    val_fraction: float = 0.2
+    gen_seed: int = 0
+    min_parts: int = 2
+    max_parts: int = 2
+    num_points: int = 512            # points sampled per part
+    rotation: str = "so3"            # training-time input rotations: "so3" | "z" | "none"
+    eval_rotation: str = "so3"
+    max_train_samples: int = 0       # 0 = all; >0 keeps a deterministic subset
+    batch_size: int = 16
+    eval_batch_size: int = 16
+    layout: str = "auto"             # "auto" | "breaking_bad" | "nsm" | "folder"
+
+    @property
+    def subset_name(self) -> str:
+        return self.subset or self.task
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights (paper section 4.5)."""
+
+    rot: float = 1.0                 # geodesic rotation
+    trans: float = 1.0               # L2 translation
+    point: float = 1.0               # chamfer on re-posed points
+    recon: float = 1.0               # canonical reconstruction chamfer
+    embed: float = 0.1               # translation embedding
+    adv: float = 0.05                # generator adversarial term L_G
+    disc: float = 1.0                # discriminator loss L_D (its own optimiser)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation, logging, evaluation and checkpointing."""
+
+    steps: int = 3000
+    lr: float = 1e-4                 # paper: Adam 1e-4
+    disc_lr: float = 1e-4
+    schedule: str = "constant"       # "constant" | "cosine"
+    final_lr_fraction: float = 0.01  # cosine decays to lr * this
+    warmup_steps: int = 0
+    clip_norm: float = 0.0           # 0 disables global-norm clipping
+    seed: int = 0
+    log_every: int = 25
+    eval_every: int = 500
+    eval_samples: int = 0            # 0 = whole validation split during periodic eval
+    ckpt_every: int = 500
+    keep_checkpoints: int = 2
+    prefetch: int = 2
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str = "default"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def default_config() -> Config:
+    """The embedded default: synthetic two-part mating, sized for a 2-core laptop."""
+    return Config()
+
+
+# ----------------------------------------------------------------------------- (de)serialisation
+def to_dict(config) -> dict:
+    """Nested plain dict (tuples become lists), JSON-serialisable."""
+    return json.loads(to_json(config))
+
+
+def to_json(config) -> str:
+    return json.dumps(dataclasses.asdict(config), sort_keys=True)
+
+
+def _build(cls, d):
+    kwargs = {}
+    defaults = cls()
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key, value in d.items():
+        if key not in names:
+            continue  # tolerate keys of other versions
+        default = getattr(defaults, key)
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = _build(type(default), value)
+        elif isinstance(default, tuple):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def from_dict(d: dict) -> Config:
+    """Inverse of :func:`to_dict` (unknown keys are ignored, missing ones take defaults)."""
+    return _build(Config, d)
+
+
+# ----------------------------------------------------------------------------- overrides
+def _valid_keys(config) -> list:
+    keys = []
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if dataclasses.is_dataclass(v):
+            keys += [f"{f.name}.{g.name}" for g in dataclasses.fields(v)]
+        else:
+            keys.append(f.name)
+    return keys
+
+
+def _parse_value(text: str, current: Any):
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        value = text  # bare strings: --set model.rot_head=vn
+    if isinstance(current, bool):
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            value = value.lower() == "true"
+        if not isinstance(value, bool):
+            raise ValueError(f"expected true/false, got {text!r}")
+    elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    elif isinstance(current, tuple) and isinstance(value, (list, tuple, int)):
+        value = tuple(value) if isinstance(value, (list, tuple)) else (value,)
+    if current is not None and not isinstance(value, type(current)):
+        raise ValueError(f"expected {type(current).__name__}, got {text!r}")
+    return value
+
+
+def override(config: Config, assignments) -> Config:
+    """Apply ``key=value`` strings (dotted keys, Python literals) to a config."""
+    for item in assignments:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        valid = _valid_keys(config)
+        if key not in valid:
+            raise KeyError(f"unknown config key {key!r}; valid keys: {', '.join(valid)}")
+        if "." in key:
+            section, name = key.split(".", 1)
+            sub = getattr(config, section)
+            try:
+                value = _parse_value(text, getattr(sub, name))
+            except ValueError as e:
+                raise ValueError(f"bad value for {key}: {e}") from None
+            config = dataclasses.replace(config, **{section: dataclasses.replace(sub, **{name: value})})
+        else:
+            config = dataclasses.replace(config, **{key: _parse_value(text, getattr(config, key))})
+    return config
+
+
+def load_config_file(path: str) -> Config:
+    """Import a Python config file and call its ``get_config()``."""
+    path = os.path.abspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"config file not found: {path}")
+    spec = importlib.util.spec_from_file_location(f"_ja_config_{abs(hash(path))}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise AttributeError(f"{path} defines no get_config()")
+    config = module.get_config()
+    if not isinstance(config, Config):
+        raise TypeError(f"{path}: get_config() must return jax_assembly.config.Config, got {type(config).__name__}")
+    return config

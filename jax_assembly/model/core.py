@@ -1,0 +1,149 @@
+"""The assembly network end to end, and the public ``init_params`` / ``assemble``."""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from .. import geometry
+from ..config import Config, ModelConfig
+from .correlation import correlate, g_proj_init
+from .encoder import encoder_apply, encoder_init
+from .heads import Decoder, Discriminator, MLPPoseHead, vn_head_apply, vn_head_init
+
+__all__ = ["model_config", "init_params", "forward", "assemble", "decode", "encode_whole",
+           "discriminate", "count_params", "validate_inputs"]
+
+_ROT_HEADS = ("mlp", "vn")
+
+
+def model_config(config) -> ModelConfig:
+    """Accept a full :class:`Config` or a :class:`ModelConfig`."""
+    if isinstance(config, Config):
+        return config.model
+    if isinstance(config, ModelConfig):
+        return config
+    raise TypeError(f"expected jax_assembly Config or ModelConfig, got {type(config).__name__}")
+
+
+def _pose_head(cfg):
+    return MLPPoseHead(tuple(cfg.regressor_widths), cfg.head_hidden)
+
+
+def init_params(key, config):
+    """Parameter pytree ``{"gen": {...}, "disc": {...}}``.
+
+    ``gen`` holds everything the generator optimiser trains (encoder, ``G``
+    projection, pose heads, decoder); ``disc`` the discriminator (empty when
+    ``model.adv`` is off). There is no normalisation state (see :mod:`jax_assembly.vn`).
+    """
+    cfg = model_config(config)
+    if cfg.rot_head not in _ROT_HEADS:
+        raise ValueError(f"unknown rot_head {cfg.rot_head!r}; expected one of {_ROT_HEADS}")
+    ks = jax.random.split(key, 6)
+    f = cfg.f
+    gen = {"encoder": encoder_init(ks[0], cfg), "g_proj": g_proj_init(ks[1], f)}
+    if cfg.rot_head == "mlp":
+        gen["head"] = _pose_head(cfg).init(ks[2], jnp.zeros((f, 3)))["params"]
+    else:
+        gen["head"] = vn_head_init(ks[2], f, tuple(cfg.vn_head_channels), cfg.head_hidden)
+    if cfg.recon:
+        gen["decoder"] = Decoder(tuple(cfg.recon_widths), cfg.recon_points).init(ks[3], jnp.zeros((f, 3)))["params"]
+    disc = {}
+    if cfg.adv:
+        disc = Discriminator(tuple(cfg.disc_widths)).init(ks[4], jnp.zeros((8, 3)), jnp.ones((8,), bool))["params"]
+    return {"gen": gen, "disc": disc}
+
+
+def count_params(tree) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
+
+
+def validate_inputs(parts, mask):
+    if parts.ndim != 4 or parts.shape[-1] != 3:
+        raise ValueError(f"parts must be [B, P, N, 3], got {list(parts.shape)}")
+    if mask.shape != parts.shape[:2]:
+        raise ValueError(f"mask must be [B, P] = {list(parts.shape[:2])}, got {list(mask.shape)}")
+
+
+def encode_parts(gen, pts_BxPxNx3, cfg):
+    """Encode every part (vmapped over objects and parts) -> ``(F, inv)`` ``[B, P, f, 3]``."""
+    enc = functools.partial(encoder_apply, cfg=cfg)
+    return jax.vmap(jax.vmap(enc, in_axes=(None, 0)), in_axes=(None, 0))(gen["encoder"], pts_BxPxNx3)
+
+
+def forward(params, parts_BxPxNx3, mask_BxP, config):
+    """Full forward pass. Returns a dict with
+
+    ``rot`` ``[B, P, 3, 3]`` and ``trans`` ``[B, P, 3]`` (the pose of the raw input
+    points: ``rot @ x + trans``), ``F``, ``inv``, ``H`` (``[B, P, f, 3]``) and
+    ``centroid`` ``[B, P, 3]``. Padded parts get the identity pose.
+    """
+    cfg = model_config(config)
+    validate_inputs(parts_BxPxNx3, mask_BxP)
+    mask = mask_BxP.astype(bool)
+    gen = params["gen"]
+    centroid = jnp.mean(parts_BxPxNx3, axis=-2)
+    centred = parts_BxPxNx3 - centroid[..., None, :]
+    F, inv = encode_parts(gen, centred, cfg)
+    H = correlate(gen["g_proj"], F, inv, mask) if cfg.corr else F
+    if cfg.rot_head == "mlp":
+        R, t_c = _pose_head(cfg).apply({"params": gen["head"]}, H)
+    else:
+        head = functools.partial(vn_head_apply, hidden=cfg.head_hidden, norm_mode=cfg.head_norm)
+        R, t_c = jax.vmap(jax.vmap(head, in_axes=(None, 0)), in_axes=(None, 0))(gen["head"], H)
+    # the heads pose the centred part: R (x - c) + t_c = R x + (t_c - R c)
+    trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
+    R = jnp.where(mask[..., None, None], R, eye)
+    trans = jnp.where(mask[..., None], trans, 0.0)
+    return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid}
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _assemble_batched(params, parts, mask, config):
+    out = forward(params, parts, mask, config)
+    return out["rot"], out["trans"]
+
+
+def assemble(params, parts, mask, config):
+    """Predict every part's pose: ``(rotations [B, P, 3, 3], translations [B, P, 3])``.
+
+    ``parts`` ``[B, P, N, 3]`` are raw points, each part in any pose (not
+    pre-centred); ``mask`` ``[B, P]`` is True for real parts. Contract:
+    ``rotations[b, p] @ x + translations[b, p]`` places every input point ``x``
+    of part ``p`` in the assembled object's frame. Unbatched ``[P, N, 3]`` /
+    ``[P]`` inputs give unbatched outputs. Jit-compiled (``config`` is static and
+    hashable); works inside the caller's ``jax.jit`` and ``jax.vmap``.
+    Inference uses no statistics of other samples.
+    """
+    parts = jnp.asarray(parts, jnp.float32)
+    mask = jnp.asarray(mask, bool)
+    cfg = model_config(config)
+    if parts.ndim == 3:
+        R, t = _assemble_batched(params, parts[None], mask[None], cfg)
+        return R[0], t[0]
+    validate_inputs(parts, mask)
+    return _assemble_batched(params, parts, mask, cfg)
+
+
+def decode(params, inv_xfx3, config):
+    """Canonical reconstruction ``[..., recon_points, 3]`` from the invariant factor."""
+    cfg = model_config(config)
+    return Decoder(tuple(cfg.recon_widths), cfg.recon_points).apply({"params": params["gen"]["decoder"]}, inv_xfx3)
+
+
+def encode_whole(params, pts_BxNx3, config):
+    """Equivariant feature ``F*`` ``[B, f, 3]`` of whole (assembled) shapes, centred first."""
+    cfg = model_config(config)
+    centred = pts_BxNx3 - jnp.mean(pts_BxNx3, axis=-2, keepdims=True)
+    enc = functools.partial(encoder_apply, cfg=cfg)
+    F, _ = jax.vmap(enc, in_axes=(None, 0))(params["gen"]["encoder"], centred)
+    return F
+
+
+def discriminate(disc_params, pts_BxMx3, mask_BxM, config):
+    """Discriminator score ``[B]`` of assembled point clouds."""
+    cfg = model_config(config)
+    return Discriminator(tuple(cfg.disc_widths)).apply({"params": disc_params}, pts_BxMx3, mask_BxM)

@@ -1,0 +1,248 @@
+"""Model-level properties: correlation equivariance, assembly invariances, padding, API."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jax_assembly as ja
+from jax_assembly import geometry as g
+from jax_assembly import graph, vn
+from jax_assembly.config import ModelConfig
+from jax_assembly.model import correlate, dense_G, encoder as E, forward
+
+TINY = ModelConfig(k=6, edge_channels=4, feat_dim=8, regressor_widths=(32, 16), head_hidden=16,
+                   vn_head_channels=(8, 4), recon_points=16, recon_widths=(16,), disc_widths=(8, 16), disc_points=32)
+N = 48
+
+
+def _parts(seed, B=2, P=3):
+    # anisotropic random parts of an object of unit size (as the data is normalised)
+    key = jax.random.PRNGKey(seed)
+    pts = jax.random.normal(key, (B, P, N, 3)) * jnp.array([0.2, 0.12, 0.06])
+    return pts + 0.3 * jax.random.normal(jax.random.fold_in(key, 1), (B, P, 1, 3))
+
+
+def _rot(seed):
+    return g.random_rotation(jax.random.PRNGKey(1000 + seed))
+
+
+def _rotate_part(pts, b, p, Q, shift=None):
+    c = pts[b, p].mean(0)
+    new = (pts[b, p] - c) @ Q.T + c + (0 if shift is None else shift)
+    return pts.at[b, p].set(new)
+
+
+@pytest.fixture(scope="module", params=["mlp", "vn"])
+def setup(request):
+    cfg = dataclasses.replace(TINY, rot_head=request.param)
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))
+    return cfg, params, fwd
+
+
+def _rel(a, b):
+    return float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-12))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_H_equivariant_to_own_rotation_invariant_to_others(setup, seed):
+    cfg, params, fwd = setup
+    pts = _parts(seed)
+    mask = jnp.ones(pts.shape[:2], bool)
+    H = fwd(pts, mask)["H"]
+    Q = _rot(seed)
+    H_i = fwd(_rotate_part(pts, 0, 1, Q), mask)["H"]
+    # part 1 rotated: its H rotates (H @ Q.T), the others' H are unchanged
+    assert _rel(H_i[0, 1], H[0, 1] @ Q.T) <= 1e-5
+    assert _rel(H_i[0, 0], H[0, 0]) <= 1e-5 and _rel(H_i[0, 2], H[0, 2]) <= 1e-5
+    assert _rel(H_i[1], H[1]) <= 1e-6  # other objects untouched
+
+
+def _assembled(out, pts):
+    return g.apply_pose(out["rot"][..., None, :, :], out["trans"][..., None, :], pts[..., None, :, :])[..., 0, :, :]
+
+
+def _assembled_pts(out, pts):
+    return jnp.einsum("bpij,bpnj->bpni", out["rot"], pts) + out["trans"][:, :, None]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_assembly_invariances(setup, seed):
+    cfg, params, fwd = setup
+    pts = _parts(seed)
+    mask = jnp.ones(pts.shape[:2], bool)
+    ref = _assembled_pts(fwd(pts, mask), pts)
+    Q = _rot(seed)
+    shift = jnp.array([0.3, -0.5, 0.2])
+    # rotate + translate another part (part 2): part 0's assembled points do not move
+    moved = _rotate_part(pts, 0, 2, Q, shift)
+    out = _assembled_pts(fwd(moved, mask), moved)
+    np.testing.assert_allclose(np.asarray(out[0, 0]), np.asarray(ref[0, 0]), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out[0, 1]), np.asarray(ref[0, 1]), atol=1e-4)
+    # translate part 0 itself: unchanged
+    moved = pts.at[0, 0].add(shift)
+    out = _assembled_pts(fwd(moved, mask), moved)
+    np.testing.assert_allclose(np.asarray(out[0, 0]), np.asarray(ref[0, 0]), atol=1e-4)
+    # rotate part 0 itself: invariant only with the equivariant head
+    moved = _rotate_part(pts, 0, 0, Q)
+    out = _assembled_pts(fwd(moved, mask), moved)
+    err = float(jnp.max(jnp.abs(out[0, 0] - ref[0, 0])))
+    if cfg.rot_head == "vn":
+        assert err <= 1e-4
+    else:
+        assert err > 1e-3  # the paper's MLP head is not equivariant; this shows the test can fail
+
+
+def test_permuting_parts_permutes_outputs(setup):
+    cfg, params, fwd = setup
+    pts = _parts(3, B=1, P=4)
+    mask = jnp.ones((1, 4), bool)
+    out = fwd(pts, mask)
+    perm = jnp.array([2, 0, 3, 1])
+    outp = fwd(pts[:, perm], mask)
+    np.testing.assert_allclose(np.asarray(outp["rot"]), np.asarray(out["rot"][:, perm]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(outp["trans"]), np.asarray(out["trans"][:, perm]), atol=1e-5)
+
+
+def test_padded_parts_change_nothing(setup):
+    cfg, params, fwd = setup
+    pts = _parts(4, B=1, P=3)
+    out = fwd(pts, jnp.ones((1, 3), bool))
+    padded = jnp.concatenate([pts, jnp.zeros((1, 2, N, 3))], axis=1)
+    # garbage in a padded slot must not matter either
+    padded2 = padded.at[0, 4].set(jax.random.normal(jax.random.PRNGKey(9), (N, 3)) * 5)
+    mask = jnp.array([[True, True, True, False, False]])
+    for pp in (padded, padded2):
+        outp = fwd(pp, mask)
+        np.testing.assert_allclose(np.asarray(outp["rot"][:, :3]), np.asarray(out["rot"]), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(outp["trans"][:, :3]), np.asarray(out["trans"]), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(outp["rot"][:, 3:]), np.broadcast_to(np.eye(3), (1, 2, 3, 3)))
+        np.testing.assert_allclose(np.asarray(outp["trans"][:, 3:]), 0.0)
+
+
+def test_one_part_object_is_finite(setup):
+    cfg, params, fwd = setup
+    pts = _parts(5, B=1, P=3)
+    out = fwd(pts, jnp.array([[True, False, False]]))
+    for key in ("rot", "trans", "H"):
+        assert np.all(np.isfinite(np.asarray(out[key])))
+    R = np.asarray(out["rot"][0, 0])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+
+
+def test_correlation_factored_equals_dense():
+    key = jax.random.PRNGKey(0)
+    f, B, P = 10, 2, 4
+    F = jax.random.normal(key, (B, P, f, 3))
+    inv = jax.random.normal(jax.random.fold_in(key, 1), (B, P, f, 3))
+    mask = jnp.array([[True, True, True, False], [True, True, False, False]])
+    from jax_assembly.model.correlation import g_proj_init
+    gp = g_proj_init(jax.random.fold_in(key, 2), f)
+    H = correlate(gp, F, inv, mask)
+    G = dense_G(gp, inv)  # B x P x f x f
+    for b in range(B):
+        valid = [p for p in range(P) if mask[b, p]]
+        for i in valid:
+            ref = sum(G[b, j] @ F[b, i] for j in valid if j != i) / (len(valid) - 1)
+            np.testing.assert_allclose(np.asarray(H[b, i]), np.asarray(ref), rtol=1e-5, atol=1e-5)
+    # G really is Linear(3 -> f) applied to the invariant rows
+    np.testing.assert_allclose(np.asarray(G[0, 0]), np.asarray(inv[0, 0] @ gp["w"].T + gp["b"]), atol=1e-5)
+
+
+def _reference_vn_encoder(params, pts, cfg):
+    """The straightforward formulation: trailing-3 layout, explicit edge features, linear after gather."""
+    k, mode = cfg.k, cfg.norm
+    x0 = pts[:, None, :]
+    e = graph.edge_features(x0, graph.knn(pts, k))
+    x1 = jnp.mean(vn.block_apply(params["conv2"], vn.block_apply(params["conv1"], e, mode), mode), axis=1)
+    e = graph.edge_features(x1, graph.knn_vectors(x1, k))
+    x2 = jnp.mean(vn.block_apply(params["conv4"], vn.block_apply(params["conv3"], e, mode), mode), axis=1)
+    e = graph.edge_features(x2, graph.knn_vectors(x2, k))
+    x3 = jnp.mean(vn.block_apply(params["conv5"], e, mode), axis=1)
+    x = vn.block_apply(params["conv6"], jnp.concatenate([x1, x2, x3], axis=1), mode)
+    xm = jnp.concatenate([x, jnp.broadcast_to(jnp.mean(x, 0), x.shape)], axis=1)
+    F = jnp.mean(xm, axis=0)
+    inv, _ = vn.std_feature_apply(params["std"], F, cfg.head_norm)
+    return F, inv
+
+
+@pytest.mark.parametrize("cfg", [TINY, ModelConfig()], ids=["tiny", "default"])
+def test_fast_encoder_equals_reference(cfg):
+    params = E.vn_encoder_init(jax.random.PRNGKey(1), cfg)
+    n = 64 if cfg is TINY else 256
+    pts = jax.random.normal(jax.random.PRNGKey(2), (n, 3)) * jnp.array([1.0, 0.7, 0.4])
+    F, inv = jax.jit(lambda p: E.vn_encoder_apply(params, p, cfg))(pts)
+    Fr, invr = jax.jit(lambda p: _reference_vn_encoder(params, p, cfg))(pts)
+    assert F.shape == (cfg.f, 3) and inv.shape == (cfg.f, 3)
+    np.testing.assert_allclose(np.asarray(F), np.asarray(Fr), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(inv), np.asarray(invr), atol=1e-5)
+
+
+def test_encoder_equivariance_and_invariance():
+    params = E.vn_encoder_init(jax.random.PRNGKey(3), TINY)
+    pts = _parts(6)[0, 0]
+    pts = pts - pts.mean(0)
+    enc = jax.jit(lambda p: E.vn_encoder_apply(params, p, TINY))
+    F, inv = enc(pts)
+    for s in range(3):
+        Q = _rot(10 + s)
+        Fq, invq = enc(pts @ Q.T)
+        assert _rel(Fq, F @ Q.T) <= 1e-5
+        assert _rel(invq, inv) <= 1e-5
+
+
+def test_assemble_api_shapes_jit_vmap():
+    cfg = TINY
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    pts = _parts(7, B=2, P=3)
+    mask = jnp.array([[True, True, True], [True, True, False]])
+    R, t = ja.assemble(params, pts, mask, cfg)
+    assert R.shape == (2, 3, 3, 3) and t.shape == (2, 3, 3)
+    assert R.dtype == jnp.float32 and t.dtype == jnp.float32
+    # also accepts the full Config, and numpy inputs
+    R2, _ = ja.assemble(params, np.asarray(pts), np.asarray(mask), ja.Config(model=cfg))
+    np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-6)
+    # inside the caller's jit with a static config
+    Rj, tj = jax.jit(ja.assemble, static_argnames="config")(params, pts, mask, config=cfg)
+    np.testing.assert_allclose(np.asarray(Rj), np.asarray(R), atol=1e-5)
+    # vmapped over a batch of unbatched objects
+    Rv, tv = jax.vmap(lambda p, m: ja.assemble(params, p, m, cfg))(pts, mask)
+    np.testing.assert_allclose(np.asarray(Rv), np.asarray(R), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(tv), np.asarray(t), atol=1e-5)
+    # the contract: rot @ x + trans
+    ref = jnp.einsum("bpij,bpnj->bpni", R, pts) + t[:, :, None]
+    out = forward(params, pts, mask, cfg)
+    np.testing.assert_allclose(np.asarray(_assembled_pts(out, pts)), np.asarray(ref), atol=1e-5)
+
+
+def test_assemble_rejects_bad_shapes():
+    params = ja.init_params(jax.random.PRNGKey(0), TINY)
+    with pytest.raises(ValueError, match=r"parts must be \[B, P, N, 3\]"):
+        ja.assemble(params, jnp.zeros((2, 3, N, 2)), jnp.ones((2, 3), bool), TINY)
+    with pytest.raises(ValueError, match="mask must be"):
+        ja.assemble(params, jnp.zeros((2, 3, N, 3)), jnp.ones((2, 4), bool), TINY)
+
+
+def test_baseline_encoder_runs_and_is_not_equivariant():
+    cfg = dataclasses.replace(TINY, encoder="dgcnn", dgcnn_channels=8)
+    params = E.dgcnn_encoder_init(jax.random.PRNGKey(0), cfg)
+    pts = _parts(8)[0, 0]
+    pts = pts - pts.mean(0)
+    F, inv = E.dgcnn_encoder_apply(params, pts, cfg)
+    Q = _rot(3)
+    Fq, _ = E.dgcnn_encoder_apply(params, pts @ Q.T, cfg)
+    assert F.shape == (cfg.f, 3)
+    assert _rel(Fq, F @ Q.T) > 1e-2
+    full = ja.init_params(jax.random.PRNGKey(0), cfg)
+    R, t = ja.assemble(full, _parts(8), jnp.ones((2, 3), bool), cfg)
+    assert np.all(np.isfinite(np.asarray(R)))
+
+
+def test_default_parameter_count():
+    # encoder + correlation + regressor ~3.1M, as in the reference network
+    cfg = dataclasses.replace(ModelConfig(), recon=False, adv=False)
+    p = ja.init_params(jax.random.PRNGKey(0), cfg)
+    n = sum(x.size for x in jax.tree_util.tree_leaves(p))
+    assert 2.9e6 < n < 3.3e6
