@@ -88,5 +88,6 @@ def edge_linear(w_Ox2C, x_NxCx3, idx_Nxk, vec_axis=-1):
         yj = jnp.einsum("oc,ncd->nod", a, x_NxCx3)
         yi = jnp.einsum("oc,ncd->nod", b - a, x_NxCx3)
     else:
-        yj, yi = x_NxCx3 @ a.T, x_NxCx3 @ (b - a).T
+        from .vn import _mix_last  # channel mixing with the row-major VJP
+        yj, yi = _mix_last(x_NxCx3, a), _mix_last(x_NxCx3, b - a)
     return gather_neighbors(yj, idx_Nxk) + yi[:, None]

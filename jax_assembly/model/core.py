@@ -73,12 +73,16 @@ def encode_parts(gen, pts_BxPxNx3, cfg):
     return jax.vmap(jax.vmap(enc, in_axes=(None, 0)), in_axes=(None, 0))(gen["encoder"], pts_BxPxNx3)
 
 
-def forward(params, parts_BxPxNx3, mask_BxP, config):
+def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     """Full forward pass. Returns a dict with
 
     ``rot`` ``[B, P, 3, 3]`` and ``trans`` ``[B, P, 3]`` (the pose of the raw input
     points: ``rot @ x + trans``), ``F``, ``inv``, ``H`` (``[B, P, f, 3]``) and
     ``centroid`` ``[B, P, 3]``. Padded parts get the identity pose.
+
+    ``whole_BxNx3`` (optional, same ``N``): whole shapes encoded in the same
+    encoder call as the parts (one compiled encoder instead of two); their
+    equivariant features are returned as ``F_whole`` ``[B, f, 3]``.
     """
     cfg = model_config(config)
     validate_inputs(parts_BxPxNx3, mask_BxP)
@@ -86,7 +90,14 @@ def forward(params, parts_BxPxNx3, mask_BxP, config):
     gen = params["gen"]
     centroid = jnp.mean(parts_BxPxNx3, axis=-2)
     centred = parts_BxPxNx3 - centroid[..., None, :]
-    F, inv = encode_parts(gen, centred, cfg)
+    extra = {}
+    if whole_BxNx3 is not None:
+        whole = whole_BxNx3 - jnp.mean(whole_BxNx3, axis=-2, keepdims=True)
+        F, inv = encode_parts(gen, jnp.concatenate([centred, whole[:, None]], axis=1), cfg)
+        extra["F_whole"] = F[:, -1]
+        F, inv = F[:, :-1], inv[:, :-1]
+    else:
+        F, inv = encode_parts(gen, centred, cfg)
     H = correlate(gen["g_proj"], F, inv, mask) if cfg.corr else F
     if cfg.rot_head == "mlp":
         R, t_c = _pose_head(cfg).apply({"params": gen["head"]}, H)
@@ -98,7 +109,7 @@ def forward(params, parts_BxPxNx3, mask_BxP, config):
     eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
     R = jnp.where(mask[..., None, None], R, eye)
     trans = jnp.where(mask[..., None], trans, 0.0)
-    return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid}
+    return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

@@ -1,0 +1,159 @@
+"""Orbax checkpoints: latest-N for resuming, best-by-validation-PA, and loading for inference.
+
+Layout of a work directory::
+
+    <workdir>/checkpoints/<step>/{params,opt,config,meta}   latest checkpoints (auto-resume)
+    <workdir>/best/<step>/{params,opt,config,meta}          best validation part accuracy
+
+Each checkpoint holds the parameters, the optimiser states / step / rng, the
+resolved config as JSON, and metadata (e.g. validation metrics). Loading for
+inference needs only ``params`` and ``config``: :func:`load_checkpoint` rebuilds
+the parameter structure from the stored config, so no training code path or
+config file is needed.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Optional
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from ..config import Config, from_dict, to_dict
+from ..model import init_params
+from .state import TrainState
+
+__all__ = ["Checkpointer", "load_checkpoint", "resolve_checkpoint_dir", "save_params"]
+
+_ITEMS = ("params", "opt", "config", "meta")
+
+
+def _opt_tree(state: TrainState):
+    return {"opt_gen": state.opt_gen, "opt_disc": state.opt_disc, "step": state.step, "rng": state.rng}
+
+
+def _manager(directory, max_to_keep, best=False):
+    opts = ocp.CheckpointManagerOptions(
+        max_to_keep=max_to_keep,
+        best_fn=(lambda m: m["pa"]) if best else None,
+        best_mode="max",
+        keep_checkpoints_without_metrics=not best,
+        create=True,
+        enable_async_checkpointing=False,
+    )
+    return ocp.CheckpointManager(os.path.abspath(directory), options=opts, item_names=_ITEMS)
+
+
+class Checkpointer:
+    """Saves and restores a run's :class:`TrainState`; see the module docstring."""
+
+    def __init__(self, workdir: str, config: Config, keep: int = 2):
+        self.workdir = os.path.abspath(workdir)
+        self.config = config
+        self.latest = _manager(os.path.join(self.workdir, "checkpoints"), keep)
+        self.best = _manager(os.path.join(self.workdir, "best"), 1, best=True)
+
+    def _args(self, state, meta):
+        return ocp.args.Composite(
+            params=ocp.args.StandardSave(state.params),
+            opt=ocp.args.StandardSave(_opt_tree(state)),
+            config=ocp.args.JsonSave(to_dict(self.config)),
+            meta=ocp.args.JsonSave(meta or {}),
+        )
+
+    def save(self, state: TrainState, meta: Optional[dict] = None):
+        step = int(state.step)
+        if step in self.latest.all_steps():
+            return
+        self.latest.save(step, args=self._args(state, meta), force=True)
+        self.latest.wait_until_finished()
+
+    def save_best(self, state: TrainState, metrics: dict):
+        """Keep this state if its validation ``metrics["pa"]`` is the best so far."""
+        step = int(state.step)
+        if step in self.best.all_steps():
+            return
+        self.best.save(step, args=self._args(state, {"val": metrics}), metrics={"pa": float(metrics["pa"])}, force=True)
+        self.best.wait_until_finished()
+
+    def latest_step(self):
+        return self.latest.latest_step()
+
+    def restore_latest(self, template: TrainState) -> Optional[TrainState]:
+        """The newest checkpoint restored into ``template``'s structure, or None if there is none."""
+        step = self.latest.latest_step()
+        if step is None:
+            return None
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
+        got = self.latest.restore(step, args=ocp.args.Composite(
+            params=ocp.args.StandardRestore(abstract.params),
+            opt=ocp.args.StandardRestore(_opt_tree(abstract)),
+        ))
+        opt = got["opt"]
+        return TrainState(step=opt["step"], params=got["params"], opt_gen=opt["opt_gen"],
+                          opt_disc=opt["opt_disc"], rng=opt["rng"])
+
+    def close(self):
+        self.latest.close()
+        self.best.close()
+
+
+def _is_step_dir(path):
+    return os.path.isdir(os.path.join(path, "params")) and os.path.isdir(os.path.join(path, "config"))
+
+
+def resolve_checkpoint_dir(path: str) -> str:
+    """A checkpoint step directory from: a step dir, a ``checkpoints``/``best`` dir
+    (newest step), or a work dir (its best checkpoint if any, else the newest)."""
+    path = os.path.abspath(os.path.expanduser(path))
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    if _is_step_dir(path):
+        return path
+
+    def newest(d):
+        steps = [int(s) for s in os.listdir(d) if s.isdigit() and _is_step_dir(os.path.join(d, s))] if os.path.isdir(d) else []
+        return os.path.join(d, str(max(steps))) if steps else None
+
+    for candidate in (newest(os.path.join(path, "best")), newest(os.path.join(path, "checkpoints")), newest(path)):
+        if candidate:
+            return candidate
+    raise FileNotFoundError(f"{path} holds no checkpoint (expected <step>/params and <step>/config)")
+
+
+def load_checkpoint(path: str):
+    """``(params, config)`` from a checkpoint written by training (or a shipped one).
+
+    ``path`` may be a work dir, a ``checkpoints``/``best`` dir, a step dir, or the
+    name of a pretrained checkpoint shipped with the package.
+    """
+    if not os.path.exists(os.path.expanduser(path)):
+        from ..pretrained import pretrained_path  # a shipped name, e.g. "mating"
+        path = pretrained_path(path)
+    step_dir = resolve_checkpoint_dir(path)
+    with open(os.path.join(step_dir, "config", "metadata")) as f:
+        config = from_dict(json.load(f))
+    abstract = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), config))
+    stored = ocp.StandardCheckpointer().metadata(os.path.join(step_dir, "params"))
+    stored_tree = getattr(stored, "item_metadata", stored)
+    stored_tree = getattr(stored_tree, "tree", stored_tree)
+    # inference-only checkpoints may omit the decoder / discriminator
+    abstract = _prune_like(abstract, stored_tree)
+    params = ocp.StandardCheckpointer().restore(os.path.join(step_dir, "params"), abstract)
+    return params, config
+
+
+def _prune_like(abstract, stored):
+    if isinstance(abstract, dict) and isinstance(stored, dict):
+        return {k: _prune_like(v, stored[k]) for k, v in abstract.items() if k in stored}
+    return abstract
+
+
+def save_params(path: str, params, config: Config):
+    """Write an inference-only checkpoint (``params`` + ``config``) readable by :func:`load_checkpoint`."""
+    path = os.path.abspath(path)
+    ckpt = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+    ckpt.save(path, ocp.args.Composite(params=ocp.args.StandardSave(jax.tree_util.tree_map(np.asarray, params)),
+                                       config=ocp.args.JsonSave(to_dict(config))), force=True)

@@ -1,0 +1,108 @@
+"""Evaluation over batches and the paper-style results table."""
+from __future__ import annotations
+
+import functools
+import json
+from collections import defaultdict
+from typing import Iterable
+
+import jax
+import numpy as np
+
+from ..config import Config
+from ..metrics import METRIC_NAMES, object_metrics
+from ..model import forward
+
+__all__ = ["evaluate", "summarize", "format_table", "TABLE_COLUMNS"]
+
+# (metric key, column title, scale)
+TABLE_COLUMNS = (
+    ("rmse_r", "RMSE(R) deg", 1.0),
+    ("gd", "GD rad", 1.0),
+    ("rmse_t", "RMSE(T) x1e-2", 100.0),
+    ("pa", "PA %", 100.0),
+    ("mae_r", "MAE(R) deg", 1.0),
+    ("mae_t", "MAE(T) x1e-2", 100.0),
+    ("cd", "CD x1e-3", 1000.0),
+)
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _predict_and_score(params, batch, config):
+    out = forward(params, batch["points"], batch["mask"], config.model)
+    m = object_metrics(batch["points"], batch["mask"], out["rot"], out["trans"], batch["rot"], batch["trans"])
+    return out["rot"], out["trans"], m
+
+
+def evaluate(params, config: Config, batches: Iterable[dict], keep_predictions=False):
+    """Run the model over ``batches`` (the loader's batch dicts).
+
+    Returns ``{"metrics": {name: [num_objects] array}, "category": [...], "sample_id": [...],
+    "num_parts": [...]}`` (plus ``"rot"``/``"trans"`` predictions if asked). Objects
+    with no valid part (padding rows of a final partial batch) are dropped.
+    """
+    per = defaultdict(list)
+    cats, ids, nparts, rots, transs = [], [], [], [], []
+    for batch in batches:
+        arrays = {k: batch[k] for k in ("points", "mask", "rot", "trans")}
+        R, t, m = _predict_and_score(params, arrays, config)
+        keep = np.asarray(batch["mask"]).any(axis=1)
+        for k in METRIC_NAMES:
+            per[k].append(np.asarray(m[k])[keep])
+        cats += [str(c) for c in np.asarray(batch["category"])[keep]]
+        ids += [str(c) for c in np.asarray(batch["sample_id"])[keep]]
+        nparts.append(np.asarray(batch["mask"]).sum(1)[keep])
+        if keep_predictions:
+            rots.append(np.asarray(R)[keep])
+            transs.append(np.asarray(t)[keep])
+    result = {
+        "metrics": {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in per.items()},
+        "category": cats,
+        "sample_id": ids,
+        "num_parts": np.concatenate(nparts) if nparts else np.zeros((0,), int),
+    }
+    if keep_predictions:
+        result["rot"] = np.concatenate(rots)
+        result["trans"] = np.concatenate(transs)
+    return result
+
+
+def _mean_row(metrics, idx=None):
+    return {k: float(np.mean(v if idx is None else v[idx])) for k, v in metrics.items()}
+
+
+def summarize(result) -> dict:
+    """Means over objects: ``{"overall": {...}, "per_category": {cat: {...}}, "num_objects": {...}}``
+    (raw metric units: radians, degrees, unit-box lengths, PA as a fraction)."""
+    m, cats = result["metrics"], np.asarray(result["category"])
+    if len(cats) == 0:
+        raise ValueError("no objects were evaluated (empty split?)")
+    out = {"overall": _mean_row(m), "per_category": {}, "num_objects": {"overall": int(len(cats))}}
+    for c in sorted(set(cats.tolist())):
+        idx = np.nonzero(cats == c)[0]
+        out["per_category"][c] = _mean_row(m, idx)
+        out["num_objects"][c] = int(len(idx))
+    return out
+
+
+def format_table(summary: dict, title: str = "") -> str:
+    """The paper-style table (overall row, then one row per category)."""
+    head = ["", "n"] + [c[1] for c in TABLE_COLUMNS]
+    rows = [["overall", str(summary["num_objects"]["overall"])] + [f"{summary['overall'][k] * s:.2f}" for k, _, s in TABLE_COLUMNS]]
+    for cat, vals in summary["per_category"].items():
+        rows.append([cat, str(summary["num_objects"][cat])] + [f"{vals[k] * s:.2f}" for k, _, s in TABLE_COLUMNS])
+    widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
+    fmt = lambda r: "| " + " | ".join(x.ljust(w) if i == 0 else x.rjust(w) for i, (x, w) in enumerate(zip(r, widths))) + " |"
+    sep = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
+    lines = ([title] if title else []) + [fmt(head), sep] + [fmt(r) for r in rows]
+    lines.append("PA: per-part chamfer < 0.01 between the input points posed with the predicted and the GT pose.")
+    return "\n".join(lines)
+
+
+def summary_json(summary: dict) -> str:
+    """JSON with both raw values and the table's scaled columns."""
+    scaled = lambda row: {title: row[k] * s for k, title, s in TABLE_COLUMNS}
+    doc = dict(summary)
+    doc["table"] = {"overall": scaled(summary["overall"]),
+                    "per_category": {c: scaled(v) for c, v in summary["per_category"].items()}}
+    return json.dumps(doc, indent=2, sort_keys=True)

@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from jax_assembly import metrics as M
+
+
+def _rots(n, seed):
+    return Rotation.random(n, random_state=seed).as_matrix().astype(np.float32)
+
+
+def _batch(B=3, P=4, N=20, seed=0):
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(size=(B, P, N, 3)).astype(np.float32) * 0.1
+    mask = np.ones((B, P), bool)
+    if B > 2:
+        mask[1, 2:] = False
+        mask[2, 3] = False
+    rg = _rots(B * P, seed).reshape(B, P, 3, 3)
+    tg = rng.normal(size=(B, P, 3)).astype(np.float32) * 0.3
+    return pts, mask, rg, tg
+
+
+def test_perfect_prediction_is_zero_error_full_accuracy():
+    pts, mask, rg, tg = _batch()
+    m = M.object_metrics(pts, mask, rg, tg, rg, tg)
+    for k in ("rmse_r", "mae_r", "rmse_t", "mae_t", "cd"):
+        np.testing.assert_allclose(np.asarray(m[k]), 0.0, atol=2e-3 if "_r" in k else 1e-6)
+    np.testing.assert_allclose(np.asarray(m["gd"]), 0.0, atol=2e-3)  # arccos near 1 is ill-conditioned in float32
+    np.testing.assert_allclose(np.asarray(m["pa"]), 1.0)
+
+
+def test_against_scipy_reference():
+    pts, mask, rg, tg = _batch(seed=1)
+    B, P = mask.shape
+    rp = _rots(B * P, 7).reshape(B, P, 3, 3)
+    tp = tg + np.random.default_rng(3).normal(size=tg.shape).astype(np.float32) * 0.05
+    m = {k: np.asarray(v) for k, v in M.object_metrics(pts, mask, rp, tp, rg, tg).items()}
+    for b in range(B):
+        v = mask[b]
+        ep = Rotation.from_matrix(rp[b][v]).as_euler("ZYX", degrees=True)[:, ::-1]
+        eg = Rotation.from_matrix(rg[b][v]).as_euler("ZYX", degrees=True)[:, ::-1]
+        d = np.abs(ep - eg)
+        d = np.minimum(d, 360 - d)
+        np.testing.assert_allclose(m["rmse_r"][b], np.sqrt((d**2).mean(1)).mean(), rtol=1e-3)
+        np.testing.assert_allclose(m["mae_r"][b], d.mean(1).mean(), rtol=1e-3)
+        rel = Rotation.from_matrix(np.swapaxes(rp[b][v], 1, 2) @ rg[b][v])
+        np.testing.assert_allclose(m["gd"][b], rel.magnitude().mean(), rtol=1e-4)
+        dt = tp[b][v] - tg[b][v]
+        np.testing.assert_allclose(m["rmse_t"][b], np.sqrt((dt**2).mean(1)).mean(), rtol=1e-5)
+        np.testing.assert_allclose(m["mae_t"][b], np.abs(dt).mean(1).mean(), rtol=1e-5)
+
+
+def test_euler_wrap_hand_computed():
+    # 179 deg vs -179 deg about z: the wrapped difference is 2 deg, not 358
+    a = Rotation.from_euler("z", 179, degrees=True).as_matrix().astype(np.float32)
+    b = Rotation.from_euler("z", -179, degrees=True).as_matrix().astype(np.float32)
+    d = np.asarray(M.euler_deg_diff(a, b))
+    np.testing.assert_allclose(d, [0, 0, 2.0], atol=1e-3)
+
+
+def _chamfer(a, b):
+    d = ((a[:, None] - b[None]) ** 2).sum(-1)
+    return d.min(1).mean() + d.min(0).mean()
+
+
+def test_part_accuracy_and_shape_chamfer_bruteforce():
+    pts, mask, rg, tg = _batch(B=2, P=3, N=16, seed=2)
+    rp = rg.copy()
+    tp = tg.copy()
+    tp[0, 0] += [0.2, 0, 0]      # far off: incorrect
+    tp[0, 1] += [0.01, 0, 0]     # tiny shift: chamfer 2e-4 < 0.01, correct
+    tp[1, 2] += [0.0, 0.5, 0.0]  # far off
+    m = {k: np.asarray(v) for k, v in M.object_metrics(pts, mask, rp, tp, rg, tg).items()}
+    for b in range(2):
+        v = mask[b]
+        pred = np.einsum("pij,pnj->pni", rp[b], pts[b]) + tp[b][:, None]
+        gt = np.einsum("pij,pnj->pni", rg[b], pts[b]) + tg[b][:, None]
+        correct = [_chamfer(pred[p], gt[p]) < 0.01 for p in range(3) if v[p]]
+        np.testing.assert_allclose(m["pa"][b], np.mean(correct), atol=1e-6)
+        pw, gw = pred[v].reshape(-1, 3), gt[v].reshape(-1, 3)
+        d = ((pw[:, None] - gw[None]) ** 2).sum(-1)
+        d1, d2 = d.min(1).reshape(v.sum(), -1), d.min(0).reshape(v.sum(), -1)
+        np.testing.assert_allclose(m["cd"][b], (d1 + d2).mean(1).mean(), rtol=1e-4)
+    assert abs(m["pa"][0] - 2 / 3) < 1e-6
+
+
+def test_padded_parts_are_excluded():
+    pts, mask, rg, tg = _batch(seed=4)
+    rp, tp = rg.copy(), tg.copy()
+    # garbage predictions only in padded slots: metrics stay perfect
+    rp[~mask] = _rots(int((~mask).sum()), 9)
+    tp[~mask] = 100.0
+    m = M.object_metrics(pts, mask, rp, tp, rg, tg)
+    np.testing.assert_allclose(np.asarray(m["pa"]), 1.0)
+    np.testing.assert_allclose(np.asarray(m["rmse_t"]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m["cd"]), 0.0, atol=1e-6)
+    # the per-object mean divides by the true part count: object 1 has 2 valid parts
+    tp2 = tg.copy()
+    tp2[1, 0] += [0.3, 0.0, 0.0]
+    m2 = M.object_metrics(pts, mask, rg, tp2, rg, tg)
+    np.testing.assert_allclose(float(m2["rmse_t"][1]), np.sqrt(0.09 / 3) / 2, rtol=1e-5)
