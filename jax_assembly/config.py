@@ -121,8 +121,10 @@ class Config:
 
 
 def default_config() -> Config:
-    """The embedded default: synthetic two-part mating, sized for a 2-core laptop."""
-    return Config()
+    """The embedded default of ``bin/train`` (:func:`jax_assembly.presets.default`): a small
+    synthetic two-part mating run sized for a 2-core laptop."""
+    from .presets import default
+    return default()
 
 
 # ----------------------------------------------------------------------------- (de)serialisation
@@ -212,7 +214,13 @@ def override(config: Config, assignments) -> Config:
 
 
 def load_config_file(path: str) -> Config:
-    """Import a Python config file and call its ``get_config()``."""
+    """Import a Python config file and call its ``get_config()``.
+
+    ``path:arg`` passes ``arg`` to ``get_config(arg)`` (e.g. ``configs/no_corr.py:fracture``).
+    """
+    arg = None
+    if ":" in os.path.basename(path):
+        path, arg = path.rsplit(":", 1)
     path = os.path.abspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"config file not found: {path}")
@@ -221,7 +229,7 @@ def load_config_file(path: str) -> Config:
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise AttributeError(f"{path} defines no get_config()")
-    config = module.get_config()
+    config = module.get_config() if arg is None else module.get_config(arg)
     if not isinstance(config, Config):
         raise TypeError(f"{path}: get_config() must return jax_assembly.config.Config, got {type(config).__name__}")
     return config

@@ -191,3 +191,31 @@ def test_wrong_channel_count_is_a_clear_error():
         vn.linear_apply(p, jnp.zeros((10, 5, 3)))
     with pytest.raises(ValueError, match="norm mode"):
         vn.norm_apply(vn.norm_init(4), jnp.zeros((10, 4, 3)), "batch")
+
+
+@pytest.mark.parametrize("vec_axis", [-1, -2])
+@pytest.mark.parametrize("shared", [False, True])
+def test_leaky_relu_custom_gradient_matches_autodiff(vec_axis, shared):
+    k = jax.random.split(jax.random.PRNGKey(5), 3)
+    shape = (40, 6, 3) if vec_axis == -1 else (40, 3, 6)
+    dshape = list(shape)
+    if shared:
+        dshape[vec_axis - 1 if vec_axis == -1 else -1] = 1
+    x = jax.random.normal(k[0], shape)
+    d = jax.random.normal(k[1], tuple(dshape))
+    w = jax.random.normal(k[2], shape)
+    f = lambda x, d: jnp.sum(vn.directional_leaky_relu(x, d, 0.2, vec_axis) * w)
+    f_ref = lambda x, d: jnp.sum(vn._leaky(x, d, 0.2, vec_axis) * w)
+    for got, ref in zip(jax.grad(f, (0, 1))(x, d), jax.grad(f_ref, (0, 1))(x, d)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), atol=1e-5)
+
+
+def test_channel_mixing_custom_gradient_matches_autodiff():
+    k = jax.random.split(jax.random.PRNGKey(6), 3)
+    x = jax.random.normal(k[0], (5, 7, 3, 4))
+    w = jax.random.normal(k[1], (6, 4))
+    g = jax.random.normal(k[2], (5, 7, 3, 6))
+    got = jax.grad(lambda x, w: jnp.sum(vn._mix_last(x, w) * g), (0, 1))(x, w)
+    ref = jax.grad(lambda x, w: jnp.sum((x @ w.T) * g), (0, 1))(x, w)
+    for a, b in zip(got, ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)

@@ -1,0 +1,7 @@
+"""`bin/train --config configs/no_adv.py[:BASE]` (BASE: mating (default), fracture, fracture20, default):
+see jax_assembly.presets.ablation."""
+from jax_assembly import presets
+
+
+def get_config(base="mating"):
+    return presets.ablation(base, "no_adv")

@@ -1,0 +1,233 @@
+"""``bin/bench``: speed and memory of training and inference, as JSON plus a table.
+
+Every timing is the median of ``reps`` runs after a warm-up call; the first
+call's compile time is reported separately. FLOPs come from XLA's cost
+analysis of the compiled step; the matmul peak is measured in the same run.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+__all__ = ["main", "run_benchmarks"]
+
+
+def _median_time(fn, reps):
+    import jax
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def _flops(compiled):
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float(ca.get("flops", float("nan"))) if ca else float("nan")
+
+
+def _synthetic_batch(B, P, N, seed=0):
+    """Random parts in the batch contract (speed does not depend on the shapes)."""
+    rng = np.random.default_rng(seed)
+    from scipy.spatial.transform import Rotation
+    pts = (rng.normal(size=(B, P, N, 3)) * [0.15, 0.1, 0.05]).astype(np.float32)
+    rot = Rotation.random(B * P, random_state=seed).as_matrix().reshape(B, P, 3, 3).astype(np.float32)
+    trans = (rng.normal(size=(B, P, 3)) * 0.2).astype(np.float32)
+    return {"points": pts, "mask": np.ones((B, P), bool), "rot": rot, "trans": trans}
+
+
+def matmul_peak(n=2048, reps=5):
+    import jax
+    import jax.numpy as jnp
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    f(a).block_until_ready()
+    return 2 * n**3 / _median_time(lambda: f(a), reps) / 1e9
+
+
+def _bench_train(config, B, P, reps):
+    import jax
+    from .losses import generator_loss
+    from .train import create_state
+    from .train.step import train_step
+
+    batch = jax.device_put(_synthetic_batch(B, P, config.data.num_points))
+    state = create_state(jax.random.PRNGKey(0), config)
+    step = jax.jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch).compile()
+    compile_s = time.perf_counter() - t0
+    flops = _flops(compiled)
+    holder = {"s": state}
+
+    def one():
+        holder["s"], m = compiled(holder["s"], batch)
+        return m
+
+    one()
+    t_step = _median_time(one, reps)
+    key = jax.random.PRNGKey(1)
+    params = holder["s"].params
+    fwd = jax.jit(lambda p, b: generator_loss(p, b, key, config)[0])
+    grad = jax.jit(jax.grad(lambda g, d, b: generator_loss({"gen": g, "disc": d}, b, key, config)[0]))
+    jax.block_until_ready(fwd(params, batch))
+    jax.block_until_ready(grad(params["gen"], params["disc"], batch))
+    t_fwd = _median_time(lambda: fwd(params, batch), reps)
+    t_grad = _median_time(lambda: grad(params["gen"], params["disc"], batch), reps)
+    parts = B * P
+    return {
+        "batch": f"{B} objects x {P} parts x {config.data.num_points} points",
+        "step_s": t_step, "step_per_part_s": t_step / parts, "step_per_object_s": t_step / B,
+        "forward_s": t_fwd, "forward_backward_s": t_grad,
+        "backward_over_forward": (t_grad - t_fwd) / t_fwd,
+        "compile_s": compile_s, "step_gflop": flops / 1e9, "step_gflops_per_s": flops / t_step / 1e9,
+    }
+
+
+def _bench_assemble(config, B_thru, P, reps):
+    import jax
+    import jax_assembly as ja
+
+    params = ja.init_params(jax.random.PRNGKey(0), config)
+    one = _synthetic_batch(1, P, config.data.num_points)
+    t0 = time.perf_counter()
+    jax.block_until_ready(ja.assemble(params, one["points"], one["mask"], config))
+    compile_s = time.perf_counter() - t0
+    lat = _median_time(lambda: ja.assemble(params, one["points"], one["mask"], config), reps)
+    many = _synthetic_batch(B_thru, P, config.data.num_points)
+    jax.block_until_ready(ja.assemble(params, many["points"], many["mask"], config))
+    t = _median_time(lambda: ja.assemble(params, many["points"], many["mask"], config), reps)
+    return {"assemble_latency_s": lat, "assemble_compile_s": compile_s,
+            "throughput_objects_per_s": B_thru / t, "throughput_batch": f"{B_thru} objects x {P} parts"}
+
+
+def _bench_loading(B, P, N, reps, workdir):
+    """Sampling + batching time of the real loader on a small generated fracture benchmark."""
+    from .data import generate_benchmark, open_dataset
+
+    root = os.path.join(workdir, "bench_data")
+    generate_benchmark("fracture", root, num_shapes=14, seed=0, cuts_per_shape=1, min_parts=P, max_parts=P,
+                       val_fraction=0.15, subset="bench", progress=False)
+    ds = open_dataset(root, subset="bench", split="train", num_points=N, min_parts=2, max_parts=P, seed=0)
+    idx = [i % len(ds) for i in range(B)]
+    ds.batch(idx, 0)
+    ts = []
+    for e in range(reps):
+        t = time.perf_counter()
+        ds.batch(idx, e + 1)
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+_RSS_SCRIPT = r"""
+import json, resource, sys
+sys.path.insert(0, {root!r})
+import jax
+from jax_assembly.bench import _synthetic_batch
+from jax_assembly.config import from_dict
+from jax_assembly.train import create_state
+from jax_assembly.train.step import train_step
+config = from_dict(json.loads({cfg!r}))
+batch = jax.device_put(_synthetic_batch({B}, {P}, config.data.num_points))
+state = create_state(jax.random.PRNGKey(0), config)
+step = jax.jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
+for _ in range(2):
+    state, m = step(state, batch)
+jax.block_until_ready(m)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def _peak_rss_gb(config, B, P):
+    from .config import to_json
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = _RSS_SCRIPT.format(root=root, cfg=to_json(config), B=B, P=P)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1800)
+    if out.returncode != 0:
+        raise RuntimeError(out.stderr[-2000:])
+    return int(out.stdout.strip().splitlines()[-1]) / 1024**2  # ru_maxrss is KiB on Linux
+
+
+def run_benchmarks(quick=False, reps=5, workdir=None):
+    import jax
+    from .config import Config, DataConfig
+    from .presets import get
+
+    if quick:
+        base = get("smoke")
+        sizes = {"train_8": (2, 4), "train_2": (4, 2), "assemble_P": 4, "thru_B": 4, "rss": (2, 4)}
+        reps = 2
+    else:
+        base = Config(name="bench", data=DataConfig(num_points=512, max_parts=8))
+        sizes = {"train_8": (4, 8), "train_2": (16, 2), "assemble_P": 8, "thru_B": 16, "rss": (8, 8)}
+    cfg = lambda P: dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=P))
+    workdir = workdir or tempfile.mkdtemp(prefix="jax_assembly_bench_")
+    res = {
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
+                    "devices": [str(d) for d in jax.devices()]},
+        "config": {"name": base.name, "num_points": base.data.num_points, "k": base.model.k,
+                   "feat_dim": base.model.feat_dim, "edge_channels": base.model.edge_channels, "quick": quick},
+        "matmul_peak_gflops_per_s": matmul_peak(512 if quick else 2048),
+    }
+    B, P = sizes["train_8"]
+    res["train_8_parts"] = _bench_train(cfg(P), B, P, reps)
+    B, P = sizes["train_2"]
+    res["train_2_parts"] = _bench_train(cfg(P), B, P, reps)
+    res["assemble"] = _bench_assemble(cfg(sizes["assemble_P"]), sizes["thru_B"], sizes["assemble_P"], reps)
+    B, P = sizes["train_8"]
+    res["loading_s_per_batch"] = _bench_loading(B, P, base.data.num_points, reps, workdir)
+    res["loading_fraction_of_step"] = res["loading_s_per_batch"] / res["train_8_parts"]["step_s"]
+    B, P = sizes["rss"]
+    res["peak_rss_gb"] = {"batch": f"{B} objects x {P} parts", "train_step": _peak_rss_gb(cfg(P), B, P)}
+    for k in ("train_8_parts", "train_2_parts"):
+        res[k]["fraction_of_matmul_peak"] = res[k]["step_gflops_per_s"] / res["matmul_peak_gflops_per_s"]
+    return res
+
+
+def format_report(res) -> str:
+    t8, t2, a = res["train_8_parts"], res["train_2_parts"], res["assemble"]
+    ms = lambda s: f"{1000 * s:.1f} ms"
+    rows = [
+        ("train step, " + t8["batch"], ms(t8["step_s"]), f"{ms(t8['step_per_part_s'])} / part, {ms(t8['step_per_object_s'])} / object"),
+        ("train step, " + t2["batch"], ms(t2["step_s"]), f"{ms(t2['step_per_part_s'])} / part, {ms(t2['step_per_object_s'])} / object"),
+        ("forward (generator loss), 8-part batch", ms(t8["forward_s"]), f"backward/forward {t8['backward_over_forward']:.2f}"),
+        ("forward (generator loss), 2-part batch", ms(t2["forward_s"]), f"backward/forward {t2['backward_over_forward']:.2f}"),
+        ("first-call compile, train step", f"{t8['compile_s']:.1f} s", f"2-part batch: {t2['compile_s']:.1f} s"),
+        ("assemble, one object", ms(a["assemble_latency_s"]), f"compile {a['assemble_compile_s']:.1f} s"),
+        ("assemble throughput, " + a["throughput_batch"], f"{a['throughput_objects_per_s']:.1f} obj/s", ""),
+        ("data loading per batch", ms(res["loading_s_per_batch"]), f"{100 * res['loading_fraction_of_step']:.1f}% of a train step"),
+        ("peak RSS, train step " + res["peak_rss_gb"]["batch"], f"{res['peak_rss_gb']['train_step']:.2f} GB", ""),
+        ("achieved in train step", f"{t8['step_gflops_per_s']:.1f} GFLOP/s",
+         f"{100 * t8['fraction_of_matmul_peak']:.1f}% of matmul peak {res['matmul_peak_gflops_per_s']:.0f} GFLOP/s"),
+    ]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    return "\n".join(f"{r[0].ljust(w0)}  {r[1].rjust(w1)}  {r[2]}" for r in rows)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="bin/bench", description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="tiny sizes (seconds; for tests)")
+    p.add_argument("--reps", type=int, default=5, help="timed repetitions per measurement (median)")
+    p.add_argument("--out", default="bench.json", help="JSON output path")
+    args = p.parse_args(argv)
+    res = run_benchmarks(quick=args.quick, reps=args.reps)
+    res["command"] = "bin/bench " + " ".join(argv if argv is not None else sys.argv[1:])
+    with open(args.out, "w") as f:
+        json.dump(res, f, indent=2)
+    print(format_report(res))
+    print(f"wrote {args.out}")

@@ -1,0 +1,123 @@
+"""Command-line entry points (``bin/train``, ``bin/eval``): argument parsing over library calls."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import sys
+
+__all__ = ["setup_runtime", "resolve_config", "train_main", "eval_main"]
+
+
+def setup_runtime(cache_dir: str | None = None):
+    """Persistent XLA compilation cache (recompiles only when the program changes) and quiet logs."""
+    import jax
+    cache_dir = cache_dir or os.environ.get("JAX_ASSEMBLY_CACHE", os.path.expanduser("~/.cache/jax_assembly/xla"))
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    logging.getLogger("absl").setLevel(logging.ERROR)
+
+
+def resolve_config(config_path: str | None, assignments, seed: int | None = None):
+    """Config file (or the embedded default), then ``--set`` overrides, then ``--seed``."""
+    from .config import default_config, load_config_file, override
+    config = load_config_file(config_path) if config_path else default_config()
+    config = override(config, assignments or [])
+    if seed is not None:
+        config = dataclasses.replace(config, train=dataclasses.replace(config.train, seed=seed))
+    return config
+
+
+def _die(msg: str):
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def train_main(argv=None):
+    p = argparse.ArgumentParser(prog="bin/train", description="Train the SE(3)-equivariant assembly model. "
+                                "With no arguments: the embedded default (small synthetic mating benchmark, "
+                                "generated on first use), ending with the results table.")
+    p.add_argument("--config", help="Python config file with get_config(); 'file.py:arg' passes arg")
+    p.add_argument("--workdir", help="run directory (default: runs/<config name>); an existing run resumes")
+    p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config entry, e.g. --set train.steps=100 --set model.rot_head=vn")
+    p.add_argument("--seed", type=int, help="training seed (train.seed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+    try:
+        config = resolve_config(args.config, args.assignments, args.seed)
+    except (KeyError, ValueError, FileNotFoundError, AttributeError, TypeError) as e:
+        _die(str(e).strip('"'))
+    setup_runtime()
+    from .train import train
+    from .train.data import DatasetBatchSource, ensure_benchmark, eval_batches, open_split
+
+    workdir = args.workdir or os.path.join("runs", config.name)
+    progress = not args.no_progress
+    d, t = config.data, config.train
+    ensure_benchmark(d, progress=progress)
+    train_ds = open_split(d, "train", seed=t.seed, limit=d.max_train_samples)
+    val_ds = open_split(d, "val", seed=12345, rotation=d.eval_rotation)
+    print(f"{config.name}: {len(train_ds)} training / {len(val_ds)} validation samples "
+          f"({', '.join(train_ds.categories)}); workdir {workdir}")
+    source = DatasetBatchSource(train_ds, d.batch_size, prefetch=t.prefetch)
+    try:
+        train(config, workdir, source, eval_batches(val_ds, d.eval_batch_size, t.eval_samples), progress=progress)
+    except KeyboardInterrupt:
+        print("stopped; run the same command again to resume", file=sys.stderr)
+        raise SystemExit(130)
+
+
+def eval_main(argv=None):
+    p = argparse.ArgumentParser(prog="bin/eval", description="Evaluate a trained run and print the paper-style table.")
+    p.add_argument("--workdir", required=True, help="run directory (its best checkpoint), a checkpoint dir, or a "
+                   "shipped checkpoint name")
+    p.add_argument("--data", help="dataset root (default: the run's data.root)")
+    p.add_argument("--subset", help="subset name (default: the run's)")
+    p.add_argument("--layout", help="auto | breaking_bad | nsm | folder")
+    p.add_argument("--split", default="val", help="split to evaluate (default: val)")
+    p.add_argument("--rotation", help="input rotations: so3 | z | none (default: the run's eval_rotation)")
+    p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
+                   help="override data.* entries, e.g. --set data.max_parts=20")
+    p.add_argument("--batch-size", type=int, help="evaluation batch size")
+    p.add_argument("--out", help="results JSON (default: <workdir>/eval_<split>.json)")
+    p.add_argument("--render", type=int, default=0, metavar="K", help="also render K samples to PNG")
+    args = p.parse_args(argv)
+    setup_runtime()
+    from .config import override
+    from .train import evaluate, format_table, load_checkpoint, summarize, summary_json
+    from .train.data import eval_batches, open_split
+
+    try:
+        params, config = load_checkpoint(args.workdir)
+        config = override(config, args.assignments)
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        _die(str(e).strip('"'))
+    d = config.data
+    repl = {k: v for k, v in (("root", args.data), ("subset", args.subset), ("layout", args.layout)) if v}
+    if repl:
+        d = dataclasses.replace(d, generate=False, **repl)
+    rotation = args.rotation or d.eval_rotation
+    ds = open_split(d, args.split, seed=12345, rotation=rotation)
+    bs = args.batch_size or d.eval_batch_size
+    result = evaluate(params, config, eval_batches(ds, bs)(), keep_predictions=args.render > 0)
+    summary = summarize(result)
+    summary["meta"] = {"checkpoint": os.path.abspath(args.workdir), "split": args.split, "rotation": rotation,
+                       "data": os.path.abspath(d.root), "subset": d.subset_name}
+    print(format_table(summary, title=f"{config.name} on {d.subset_name}/{args.split} (rotation {rotation})"))
+    out = args.out or os.path.join(args.workdir if os.path.isdir(args.workdir) else ".", f"eval_{args.split}.json")
+    with open(out, "w") as f:
+        f.write(summary_json(summary))
+    print(f"wrote {out}")
+    if args.render:
+        from .render import render_assembly_comparison
+        rdir = os.path.join(os.path.dirname(out) or ".", f"renders_{args.split}")
+        os.makedirs(rdir, exist_ok=True)
+        for i in range(min(args.render, len(ds))):
+            s = ds.sample(i, 0)
+            png = os.path.join(rdir, f"{i:03d}_{s['sample_id'].replace('/', '_')}.png")
+            render_assembly_comparison(png, s["points"], s["mask"], result["rot"][i], result["trans"][i],
+                                       s["rot"], s["trans"], title=s["sample_id"])
+        print(f"rendered {min(args.render, len(ds))} samples to {rdir}")

@@ -1,0 +1,99 @@
+"""Glue between a :class:`~jax_assembly.config.DataConfig` and the data package:
+locating (or generating) the benchmark, opening splits, and batch streams by step."""
+from __future__ import annotations
+
+import os
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ..config import DataConfig
+
+__all__ = ["ensure_benchmark", "open_split", "DatasetBatchSource", "pad_batch", "eval_batches"]
+
+
+def _split_file(dcfg: DataConfig, split: str) -> str:
+    return os.path.join(dcfg.root, f"{dcfg.subset_name}.{split}.txt")
+
+
+def ensure_benchmark(dcfg: DataConfig, log: Callable[[str], None] = print, progress: bool = True) -> str:
+    """The dataset root; generates the synthetic benchmark there first when it is missing
+    and ``dcfg.generate`` is set (resumable: an interrupted generation continues)."""
+    from ..data import generate_benchmark
+
+    root = os.path.abspath(dcfg.root)
+    done = os.path.isfile(_split_file(dcfg, "train")) and os.path.isfile(_split_file(dcfg, "val"))
+    if done and not dcfg.generate:
+        return root
+    if not done and not dcfg.generate:
+        raise FileNotFoundError(
+            f"no {dcfg.subset_name!r} benchmark under {root} (expected {dcfg.subset_name}.train.txt); "
+            "generate it with bin/make-data or set data.generate=True")
+    if dcfg.task not in ("mating", "fracture"):
+        return root
+    if not done:
+        log(f"generating the synthetic {dcfg.task} benchmark ({dcfg.num_shapes} shapes) in {root}")
+    report = generate_benchmark(
+        dcfg.task, root, num_shapes=dcfg.num_shapes, seed=dcfg.gen_seed, cuts_per_shape=dcfg.cuts_per_shape,
+        min_parts=dcfg.min_parts, max_parts=dcfg.max_parts, val_fraction=dcfg.val_fraction,
+        subset=dcfg.subset_name, progress=progress and not done)
+    if not done:
+        log(str(report))
+    return root
+
+
+def open_split(dcfg: DataConfig, split: str, *, seed: int = 0, rotation: str | None = None, limit: int = 0):
+    """An :class:`~jax_assembly.data.AssemblyDataset` for ``split`` of the configured data."""
+    from ..data import open_dataset
+
+    return open_dataset(
+        dcfg.root, subset=dcfg.subset_name, split=split, layout=dcfg.layout,
+        num_points=dcfg.num_points, min_parts=dcfg.min_parts, max_parts=dcfg.max_parts,
+        rotation=rotation or dcfg.rotation, seed=seed, limit=limit or None, name=f"{dcfg.subset_name}/{split}")
+
+
+class DatasetBatchSource:
+    """Training batches by global step: step ``s`` is batch ``s % n`` of epoch ``s // n``
+    (``n`` full batches per epoch), each a pure function of ``(seed, epoch, index)``."""
+
+    def __init__(self, dataset, batch_size: int, prefetch: int = 2):
+        if len(dataset) < batch_size:
+            raise ValueError(f"{dataset.name}: {len(dataset)} samples, fewer than batch_size={batch_size}")
+        self.dataset, self.batch_size, self.prefetch = dataset, batch_size, prefetch
+        self.steps_per_epoch = len(dataset) // batch_size
+
+    def iterate(self, start_step: int):
+        epoch, first = divmod(start_step, self.steps_per_epoch)
+        while True:
+            yield from self.dataset.batches(self.batch_size, epoch, drop_last=True, start=first,
+                                            prefetch=self.prefetch)
+            epoch, first = epoch + 1, 0
+
+
+def pad_batch(batch: dict, size: int) -> dict:
+    """Pad a final partial batch to ``size`` objects with empty (all-masked) rows, so the
+    jitted evaluation keeps one shape; :func:`~jax_assembly.train.evaluate` drops them."""
+    b = len(batch["mask"])
+    if b == size:
+        return batch
+    out = {}
+    for k, v in batch.items():
+        v = np.asarray(v)
+        fill = np.zeros((size - b,) + v.shape[1:], v.dtype)
+        if k == "rot":
+            fill[...] = np.eye(3, dtype=v.dtype)
+        out[k] = np.concatenate([v, fill])
+    return out
+
+
+def eval_batches(dataset, batch_size: int, limit: int = 0) -> Callable[[], Iterable[dict]]:
+    """A callable giving the (fixed: epoch 0, unshuffled) evaluation batches, padded to
+    ``batch_size``; ``limit`` > 0 evaluates only the first ``limit`` objects."""
+    def gen():
+        seen = 0
+        for batch in dataset.batches(batch_size, 0, shuffle=False, prefetch=2):
+            if limit and seen >= limit:
+                return
+            seen += len(batch["mask"])
+            yield pad_batch(batch, batch_size)
+    return gen

@@ -1,0 +1,51 @@
+import os
+
+import jax
+import pytest
+
+from jax_assembly import presets
+from jax_assembly.config import (Config, default_config, from_dict, load_config_file, override, to_dict)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_configs_are_hashable_and_round_trip():
+    for name in presets.NAMES:
+        c = presets.get(name)
+        hash(c)
+        assert from_dict(to_dict(c)) == c
+
+
+def test_override_types_and_errors():
+    c = default_config()
+    c2 = override(c, ["model.k=10", "model.rot_head=vn", "train.lr=3e-4", "model.te=false",
+                      "model.regressor_widths=(64,32)", "train.steps=5"])
+    assert (c2.model.k, c2.model.rot_head, c2.train.lr, c2.model.te) == (10, "vn", 3e-4, False)
+    assert c2.model.regressor_widths == (64, 32) and c2.train.steps == 5
+    assert override(c, ["train.lr=1"]).train.lr == 1.0  # int accepted for float
+    with pytest.raises(KeyError, match="unknown config key 'model.kk'.*model.k"):
+        override(c, ["model.kk=3"])
+    with pytest.raises(ValueError, match="bad value for model.k"):
+        override(c, ["model.k=abc"])
+    with pytest.raises(ValueError, match="key=value"):
+        override(c, ["model.k"])
+
+
+def test_config_files_load_and_match_presets():
+    names = [f[:-3] for f in os.listdir(os.path.join(ROOT, "configs")) if f.endswith(".py")]
+    assert {"default", "mating", "fracture", "fracture20", "smoke", "no_corr", "no_te", "no_adv", "baseline"} <= set(names)
+    for n in names:
+        c = load_config_file(os.path.join(ROOT, "configs", f"{n}.py"))
+        assert isinstance(c, Config)
+    frac = load_config_file(os.path.join(ROOT, "configs", "no_corr.py:fracture"))
+    assert frac.model.corr is False and frac.data.max_parts == 8 and frac.name == "fracture_no_corr"
+    assert load_config_file(os.path.join(ROOT, "configs", "baseline.py")).model.encoder == "dgcnn"
+    assert presets.get("mating_no_te").model.te is False
+    with pytest.raises(FileNotFoundError):
+        load_config_file("configs/nope.py")
+
+
+def test_default_config_is_static_for_jit():
+    c = default_config()
+    f = jax.jit(lambda x, config: x * config.model.k, static_argnames="config")
+    assert int(f(1, config=c)) == c.model.k
