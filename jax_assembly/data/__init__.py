@@ -1,0 +1,1 @@
+"""Data subsystem: procedural shapes, cuts and fractures, on-disk benchmark, loaders."""
