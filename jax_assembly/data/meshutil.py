@@ -14,6 +14,7 @@ import numpy as np
 __all__ = [
     "to_arrays",
     "from_arrays",
+    "components",
     "mesh_volume",
     "volume_centroid",
     "normalize_solid",
@@ -42,6 +43,17 @@ def from_arrays(verts_Vx3, faces_Fx3) -> mf.Manifold:
     if solid.status() != mf.Error.NoError:
         raise ValueError(f"mesh is not a closed oriented 2-manifold ({solid.status()})")
     return solid
+
+
+def components(solid: mf.Manifold, min_volume: float = 1e-10) -> list[mf.Manifold]:
+    """Connected components of ``solid`` with volume above ``min_volume``.
+
+    Booleans on coincident faces can leave flat, zero-volume shells behind; they carry no
+    material and are dropped here.
+    """
+    if solid.is_empty():
+        return []
+    return [c for c in solid.decompose() if c.volume() > min_volume]
 
 
 def mesh_volume(verts_Vx3, faces_Fx3) -> float:
