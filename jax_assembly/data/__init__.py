@@ -1,1 +1,58 @@
-"""Data subsystem: procedural shapes, cuts and fractures, on-disk benchmark, loaders."""
+"""Data subsystem: procedural shapes, NSM cuts, multi-part fractures, benchmark writer, loaders.
+
+Main entry points:
+
+* :func:`generate_benchmark` - write a ``mating`` / ``fracture`` benchmark in the Breaking Bad
+  layout (resumable, deterministic, parallel).
+* :func:`load_breaking_bad`, :func:`load_nsm`, :func:`load_fragment_folders`,
+  :func:`open_dataset` - build an :class:`AssemblyDataset` whose ``batches()`` yield the batch
+  contract (``points``, ``mask``, ``rot``, ``trans``, ``num_parts``, ``category``,
+  ``sample_id``).
+* :func:`read_fragment` - read one mesh or point-cloud fragment file.
+
+The package is pure numpy / trimesh / manifold3d and never imports model or training code.
+"""
+from .generate import DEFAULTS, GENERATOR_VERSION, TASKS, GenerationReport, generate_benchmark
+from .loader import (
+    AssemblyDataset,
+    DataError,
+    DataWarning,
+    Fragment,
+    LayoutError,
+    MeshError,
+    PartCountError,
+    SkipSummary,
+    SplitEntryError,
+    load_breaking_bad,
+    load_fragment_folders,
+    load_nsm,
+    open_dataset,
+    random_rotations,
+    read_fragment,
+)
+from .shapes import CATEGORIES, make_shape
+
+__all__ = [
+    "AssemblyDataset",
+    "CATEGORIES",
+    "DEFAULTS",
+    "DataError",
+    "DataWarning",
+    "Fragment",
+    "GENERATOR_VERSION",
+    "GenerationReport",
+    "LayoutError",
+    "MeshError",
+    "PartCountError",
+    "SkipSummary",
+    "SplitEntryError",
+    "TASKS",
+    "generate_benchmark",
+    "load_breaking_bad",
+    "load_fragment_folders",
+    "load_nsm",
+    "make_shape",
+    "open_dataset",
+    "random_rotations",
+    "read_fragment",
+]

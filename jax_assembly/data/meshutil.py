@@ -79,9 +79,9 @@ def normalize_solid(solid: mf.Manifold) -> mf.Manifold:
 
 
 def format_obj(verts_Vx3, faces_Fx3, header: str = "") -> str:
-    """Deterministic OBJ text: ``v`` lines with ``%.9g`` coordinates, 1-based ``f`` lines."""
+    """Deterministic OBJ text: ``v`` lines with ``%.8g`` coordinates, 1-based ``f`` lines."""
     lines = [f"# {header}"] if header else []
-    lines += ["v %.9g %.9g %.9g" % tuple(v) for v in np.asarray(verts_Vx3, dtype=np.float64)]
+    lines += ["v %.8g %.8g %.8g" % tuple(v) for v in np.asarray(verts_Vx3, dtype=np.float64)]
     lines += ["f %d %d %d" % tuple(f) for f in np.asarray(faces_Fx3, dtype=np.int64) + 1]
     return "\n".join(lines) + "\n"
 

@@ -1,0 +1,354 @@
+"""Benchmark generation in the Breaking Bad layout.
+
+Layout written under ``root``::
+
+    <root>/<subset>/<Category>/<shape_id>/object.obj                 the uncut object
+    <root>/<subset>/<Category>/<shape_id>/fractured_<k>/piece_<n>.obj
+    <root>/<subset>/<Category>/<shape_id>/fractured_<k>/meta.json
+    <root>/<subset>.train.txt, <root>/<subset>.val.txt               '<subset>/<Category>/<shape_id>' lines
+    <root>/<subset>.generator.json                                   parameters of the run
+
+All meshes are in the object's canonical frame (z up, volume centroid at the origin, largest
+bounding-box side 1); pieces are watertight, single connected components, and partition the
+object. Subsets: ``mating`` (two-part NSM cuts) and ``fracture`` (multi-part).
+
+Determinism: every shape and every sample has its own seed derived from ``(seed, task,
+category, shape index, k)``, so the same seed gives byte-identical files whatever the number
+of workers or the order of completion. Each sample is written into a hidden temporary folder
+and renamed into place when complete, so a crash never leaves a half-written sample, and a
+rerun skips samples that already exist (resumable). Concurrent runs into one folder are not
+supported.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import cuts, fracture, shapes
+from .meshutil import atomic_write_text, format_obj, mesh_volume, to_arrays
+
+__all__ = [
+    "GENERATOR_VERSION",
+    "TASKS",
+    "DEFAULTS",
+    "GenerationReport",
+    "plan_shapes",
+    "split_shapes",
+    "generate_benchmark",
+]
+
+GENERATOR_VERSION = "1.0"
+TASKS = ("mating", "fracture")
+DEFAULTS = {
+    "mating": {"num_shapes": 280, "cuts_per_shape": 8},
+    "fracture": {"num_shapes": 280, "cuts_per_shape": 4},
+}
+"""Default benchmark sizes per task (20 shapes per category x 14 categories)."""
+
+
+def _tag(text: str) -> int:
+    return zlib.crc32(text.encode("utf-8"))
+
+
+def _shape_id(category: str, index: int) -> str:
+    snake = "".join("_" + c.lower() if c.isupper() else c for c in category).lstrip("_")
+    return f"{snake}_{index:04d}"
+
+
+def plan_shapes(num_shapes: int, categories=None) -> list[tuple[str, int, str]]:
+    """Shapes of a benchmark: ``[(category, index_within_category, shape_id)]``.
+
+    Shape ``i`` belongs to ``categories[i % C]``, so categories are balanced.
+    """
+    cats = tuple(categories) if categories else shapes.CATEGORIES
+    for c in cats:
+        shapes.category_builder(c)  # validates the name
+    return [(cats[i % len(cats)], i // len(cats), _shape_id(cats[i % len(cats)], i // len(cats)))
+            for i in range(num_shapes)]
+
+
+def split_shapes(planned, val_fraction: float, seed: int) -> tuple[list, list]:
+    """Split shapes (not cuts) into train / val, stratified by category.
+
+    Per category, ``round(val_fraction * n)`` shapes (at least one when ``val_fraction > 0``
+    and the category has two or more) are chosen at random for validation.
+    """
+    rng = np.random.default_rng([seed, _tag("split")])
+    train, val = [], []
+    by_cat: dict[str, list] = {}
+    for item in planned:
+        by_cat.setdefault(item[0], []).append(item)
+    for cat in sorted(by_cat):
+        items = by_cat[cat]
+        n_val = int(round(val_fraction * len(items)))
+        if val_fraction > 0 and len(items) >= 2:
+            n_val = max(n_val, 1)
+        chosen = set(rng.permutation(len(items))[:n_val].tolist())
+        for i, item in enumerate(items):
+            (val if i in chosen else train).append(item)
+    return train, val
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: str
+    subset: str
+    category: str
+    index: int
+    shape_id: str
+    k: int
+    seed: int
+    options: tuple  # sorted (name, value) pairs of task options
+
+
+@dataclass
+class GenerationReport:
+    """What a :func:`generate_benchmark` call did."""
+
+    task: str
+    root: str
+    subset: str
+    planned: int = 0
+    written: int = 0
+    existing: int = 0
+    failed: list = field(default_factory=list)  # [(sample_id, reason)]
+    seconds: float = 0.0
+    train_shapes: int = 0
+    val_shapes: int = 0
+
+    @property
+    def samples_per_second(self) -> float:
+        return self.written / self.seconds if self.seconds > 0 else 0.0
+
+    def __str__(self) -> str:
+        return (
+            f"{self.task}: {self.written} samples written, {self.existing} already present, "
+            f"{len(self.failed)} failed, {self.seconds:.1f} s ({self.samples_per_second:.2f} samples/s); "
+            f"{self.train_shapes} train / {self.val_shapes} val shapes under {self.root}/{self.subset}"
+        )
+
+
+_SHAPE_CACHE: dict = {}
+
+
+def _shape(category: str, index: int, seed: int):
+    key = (category, index, seed)
+    if key not in _SHAPE_CACHE:
+        _SHAPE_CACHE.clear()
+        rng = np.random.default_rng([seed, _tag(category), index])
+        _SHAPE_CACHE[key] = shapes.make_shape(category, rng)
+    return _SHAPE_CACHE[key]
+
+
+def _make_sample(job: _Job, solid):
+    """Generate one sample: ``(pieces, meta)`` or ``(None, reason)``."""
+    opts = dict(job.options)
+    entropy = [job.seed, _tag(job.task), _tag(job.category), job.index, job.k]
+    rng = np.random.default_rng(entropy)
+    meta = {"sample_seed_entropy": entropy}
+    if job.task == "mating":
+        cut_type = opts["cut_types"][job.k % len(opts["cut_types"])]
+        result = cuts.mating_cut(solid, cut_type, rng, max_tries=opts["max_tries"])
+        if result is None:
+            return None, f"no acceptable {cut_type} cut in {opts['max_tries']} tries"
+        meta["cut"] = result.meta
+        return result.parts, meta
+    for attempt in range(1, opts["max_tries"] + 1):
+        target = int(rng.integers(opts["min_parts"], opts["max_parts"] + 1))
+        try:
+            result = fracture.fracture(
+                solid, target, rng, min_parts=opts["min_parts"], max_parts=opts["max_parts"],
+                min_volume_fraction=opts["min_volume_fraction"], wall_noise=opts["wall_noise"],
+            )
+        except fracture.FractureError:
+            continue
+        if result is not None:
+            pieces, seeds = result
+            meta["fracture"] = {
+                "method": "sequential-voronoi",
+                "target_pieces": target,
+                "seeds": seeds.tolist(),
+                "wall_noise": opts["wall_noise"],
+                "min_volume_fraction": opts["min_volume_fraction"],
+                "tries": attempt,
+            }
+            return pieces, meta
+    return None, f"no valid fracture in {opts['max_tries']} tries"
+
+
+def _run_job(args) -> tuple[str, str, str]:
+    """Worker entry point: returns ``(sample_id, status, reason)``."""
+    root, job = args
+    shape_dir = Path(root) / job.subset / job.category / job.shape_id
+    final = shape_dir / f"fractured_{job.k}"
+    sample_id = f"{job.subset}/{job.category}/{job.shape_id}/fractured_{job.k}"
+    if final.is_dir():
+        return sample_id, "existing", ""
+    solid = _shape(job.category, job.index, job.seed)
+    shape_dir.mkdir(parents=True, exist_ok=True)
+    obj_path = shape_dir / "object.obj"
+    if not obj_path.exists():
+        atomic_write_text(obj_path, format_obj(*to_arrays(solid), header=f"{job.shape_id} canonical frame"))
+    pieces, meta = _make_sample(job, solid)
+    if pieces is None:
+        return sample_id, "failed", meta
+    tmp = shape_dir / f".tmp-fractured_{job.k}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    records = []
+    for n, (verts, faces) in enumerate(pieces):
+        name = f"piece_{n}.obj"
+        _write_piece(tmp / name, verts, faces, f"{sample_id} piece {n}")
+        a, b, c = (verts[faces[:, i]] for i in range(3))
+        area = float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+        records.append({"file": name, "volume": mesh_volume(verts, faces), "area": area,
+                        "num_faces": int(len(faces))})
+    meta = {
+        "generator": "jax_assembly.data",
+        "generator_version": GENERATOR_VERSION,
+        "task": job.task,
+        "sample_id": sample_id,
+        "category": job.category,
+        "shape_id": job.shape_id,
+        "seed": job.seed,
+        "shape_seed_entropy": [job.seed, _tag(job.category), job.index],
+        "frame": "canonical: z up, volume centroid at origin, largest bounding-box side 1",
+        "object_volume": float(solid.volume()),
+        "num_pieces": len(pieces),
+        "pieces": records,
+        **meta,
+    }
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    os.rename(tmp, final)
+    return sample_id, "written", ""
+
+
+def _write_piece(path, verts, faces, header):
+    """Write one piece file (a separate function so tests can inject a crash mid-sample)."""
+    path.write_text(format_obj(verts, faces, header=header), encoding="ascii")
+
+
+def _clean_stale(subset_dir: Path) -> None:
+    """Remove temporary sample folders left by a crashed run."""
+    if subset_dir.is_dir():
+        for tmp in subset_dir.glob("*/*/.tmp-*"):
+            shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
+
+
+def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int = 0, *,
+                       categories=None, cuts_per_shape: int | None = None, min_parts: int = 2,
+                       max_parts: int = 8, val_fraction: float = 0.2, workers: int | None = None,
+                       cut_types=cuts.PAPER_CUT_TYPES, wall_noise: float = 0.02,
+                       min_volume_fraction: float = 0.02, max_tries: int | None = None,
+                       subset: str | None = None, progress: bool = True) -> GenerationReport:
+    """Generate (or complete) a benchmark under ``out``; see the module doc for the layout.
+
+    Args:
+      task: ``'mating'`` (two-part NSM cuts) or ``'fracture'`` (``min_parts..max_parts`` pieces).
+      out: root folder; created if missing.
+      num_shapes: number of objects (balanced over ``categories``); default per task in
+        :data:`DEFAULTS`.
+      seed: master seed; same seed, same files (byte for byte).
+      categories: category names (default :data:`jax_assembly.data.shapes.CATEGORIES`).
+      cuts_per_shape: samples per object (``fractured_0..K-1``); default per task.
+      min_parts, max_parts: piece-count range of ``fracture`` (2..20 supported).
+      val_fraction: fraction of shapes (per category) listed in ``<subset>.val.txt``.
+      workers: worker processes (default: the CPU count); 1 runs in-process.
+      cut_types: ``mating`` cut types, used round-robin over ``k`` (default: the paper's 4).
+      wall_noise: amplitude of the curved fracture walls (0 = planar Voronoi walls).
+      min_volume_fraction: smallest ``fracture`` piece, as a fraction of the object's volume.
+      max_tries: attempts per sample before it is recorded as failed (default 50 / 10).
+      subset: folder name (default: the task name).
+      progress: show a tqdm bar.
+    Returns a :class:`GenerationReport`; samples that already exist are skipped, so calling
+    this on a complete benchmark only verifies it and rewrites the split files.
+    Raises ``ValueError`` if ``out`` holds a benchmark generated with other parameters.
+    """
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    if not 2 <= min_parts <= max_parts:
+        raise ValueError(f"need 2 <= min_parts <= max_parts, got {min_parts}, {max_parts}")
+    for ct in cut_types:
+        if ct not in cuts.CUT_TYPES:
+            raise ValueError(f"unknown cut type {ct!r}; choose from {', '.join(cuts.CUT_TYPES)}")
+    num_shapes = DEFAULTS[task]["num_shapes"] if num_shapes is None else int(num_shapes)
+    cuts_per_shape = DEFAULTS[task]["cuts_per_shape"] if cuts_per_shape is None else int(cuts_per_shape)
+    subset = subset or task
+    root = Path(out).resolve()
+    planned = plan_shapes(num_shapes, categories)
+    if task == "mating":
+        options = {"cut_types": tuple(cut_types), "max_tries": max_tries or 50}
+    else:
+        options = {"min_parts": min_parts, "max_parts": max_parts, "wall_noise": float(wall_noise),
+                   "min_volume_fraction": float(min_volume_fraction), "max_tries": max_tries or 10}
+    params = {
+        "generator_version": GENERATOR_VERSION, "task": task, "seed": seed,
+        "categories": sorted({c for c, _, _ in planned}), "cuts_per_shape": cuts_per_shape,
+        "val_fraction": val_fraction, **{k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
+    }
+    root.mkdir(parents=True, exist_ok=True)
+    manifest = root / f"{subset}.generator.json"
+    if manifest.exists():
+        old = json.loads(manifest.read_text())
+        old_params = {k: v for k, v in old.items() if k != "num_shapes"}
+        if old_params != params:
+            diff = sorted(k for k in set(old_params) | set(params) if old_params.get(k) != params.get(k))
+            raise ValueError(
+                f"{root} already holds a '{subset}' benchmark generated with different parameters "
+                f"({', '.join(diff)}); use another --out folder or delete {manifest}"
+            )
+    atomic_write_text(manifest, json.dumps({**params, "num_shapes": num_shapes}, indent=1, sort_keys=True) + "\n")
+    _clean_stale(root / subset)
+
+    opt_items = tuple(sorted(options.items()))
+    jobs = [(str(root), _Job(task, subset, c, i, sid, k, seed, opt_items))
+            for c, i, sid in planned for k in range(cuts_per_shape)]
+    report = GenerationReport(task=task, root=str(root), subset=subset, planned=len(jobs))
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
+    start = time.perf_counter()
+    done_shapes = set()
+    bar = pool = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs), desc=f"make-data {task}", unit="sample")
+    try:
+        if workers == 1:
+            results = map(_run_job, jobs)
+        else:
+            pool = mp.get_context("spawn").Pool(workers)
+            results = pool.imap(_run_job, jobs, chunksize=max(1, cuts_per_shape))
+        for sample_id, status, reason in results:
+            if status == "written":
+                report.written += 1
+            elif status == "existing":
+                report.existing += 1
+            else:
+                report.failed.append((sample_id, reason))
+            if status != "failed":
+                done_shapes.add(sample_id.rsplit("/", 1)[0])
+            if bar is not None:
+                bar.update(1)
+        if pool is not None:
+            pool.close()
+            pool.join()
+    finally:
+        if bar is not None:
+            bar.close()
+        if pool is not None:
+            pool.terminate()
+    report.seconds = time.perf_counter() - start
+    train, val = split_shapes(planned, val_fraction, seed)
+    for name, items in (("train", train), ("val", val)):
+        lines = sorted(f"{subset}/{c}/{sid}" for c, _, sid in items if f"{subset}/{c}/{sid}" in done_shapes)
+        atomic_write_text(root / f"{subset}.{name}.txt", "".join(line + "\n" for line in lines))
+        setattr(report, f"{name}_shapes", len(lines))
+    return report
