@@ -313,13 +313,22 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
     jobs = [(str(root), _Job(task, subset, c, i, sid, k, seed, opt_items))
             for c, i, sid in planned for k in range(cuts_per_shape)]
     report = GenerationReport(task=task, root=str(root), subset=subset, planned=len(jobs))
+    done_shapes = set()
+    todo = []
+    for item in jobs:  # finished samples are skipped here, before any worker starts
+        job = item[1]
+        if (root / job.subset / job.category / job.shape_id / f"fractured_{job.k}").is_dir():
+            report.existing += 1
+            done_shapes.add(f"{job.subset}/{job.category}/{job.shape_id}")
+        else:
+            todo.append(item)
+    jobs = todo
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
     start = time.perf_counter()
-    done_shapes = set()
     bar = pool = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(jobs), desc=f"make-data {task}", unit="sample")
+        bar = tqdm(total=report.planned, initial=report.existing, desc=f"make-data {task}", unit="sample")
     try:
         if workers == 1:
             results = map(_run_job, jobs)

@@ -1,0 +1,89 @@
+"""Multi-part fractures: exact partition, watertight connected pieces, merging rules."""
+import manifold3d as mf
+import numpy as np
+import pytest
+import trimesh
+
+from jax_assembly.data import fracture as fr
+from jax_assembly.data.meshutil import from_arrays, mesh_volume, to_arrays
+from jax_assembly.data.shapes import make_shape
+
+
+def _check_pieces(solid, pieces, min_fraction):
+    total = solid.volume()
+    vols = []
+    for verts, faces in pieces:
+        mesh = trimesh.Trimesh(verts, faces, process=False)
+        assert mesh.is_watertight and mesh.is_winding_consistent
+        assert len(from_arrays(verts, faces).decompose()) == 1
+        vols.append(mesh_volume(verts, faces))
+    # the pieces partition the object: volumes add up to boolean precision
+    np.testing.assert_allclose(sum(vols), total, rtol=1e-6)
+    assert min(vols) >= min_fraction * total
+    return vols
+
+
+@pytest.mark.parametrize("wall_noise", [0.0, 0.02])
+@pytest.mark.parametrize("category", ["Mug", "Ring"])
+def test_fracture_partitions_the_object(category, wall_noise):
+    solid = make_shape(category, np.random.default_rng(5))
+    result = fr.fracture(solid, 6, np.random.default_rng(1), min_parts=2, max_parts=8,
+                         min_volume_fraction=0.02, wall_noise=wall_noise)
+    assert result is not None
+    pieces, seeds = result
+    assert 2 <= len(pieces) <= 8 and seeds.shape == (6, 3)
+    _check_pieces(solid, pieces, 0.02)
+
+
+def test_max_parts_is_enforced_by_merging():
+    solid = mf.Manifold.cube((1.0, 1.0, 1.0), center=True)
+    pieces, _ = fr.fracture(solid, 12, np.random.default_rng(2), min_parts=2, max_parts=5)
+    assert len(pieces) == 5
+    _check_pieces(solid, pieces, 0.0)
+
+
+def test_twenty_pieces_are_supported():
+    solid = mf.Manifold.cube((1.0, 0.6, 0.4), center=True)
+    pieces, _ = fr.fracture(solid, 20, np.random.default_rng(3), max_parts=20, min_volume_fraction=0.005)
+    assert 15 <= len(pieces) <= 20
+    _check_pieces(solid, pieces, 0.005)
+
+
+def test_planar_voronoi_pieces_are_the_voronoi_cells():
+    solid = mf.Manifold.cube((1.0, 1.0, 1.0), center=True)
+    seeds = np.array([[-0.25, -0.25, 0.0], [0.25, -0.25, 0.0], [0.0, 0.3, 0.1]])
+    pieces = fr.voronoi_pieces(solid, seeds, np.random.default_rng(0))
+    for k, piece in enumerate(pieces):
+        verts, _ = to_arrays(piece)
+        d = np.linalg.norm(verts[:, None, :] - seeds[None], axis=-1)  # [V, K]
+        # every vertex of cell k is at least as close to seed k as to any other seed
+        assert np.all(d[:, k] <= d.min(1) + 1e-9)
+
+
+def test_small_fragment_merges_into_its_largest_contact_neighbour():
+    big_a = mf.Manifold.cube((1.0, 1.0, 1.0))                        # x in [0, 1]
+    big_b = mf.Manifold.cube((1.0, 1.0, 1.0)).translate((1.0, 0, 0))  # x in [1, 2]
+    # a small box on top, touching A over 0.1 x 0.1 and B over 0.05 x 0.1
+    small = mf.Manifold.cube((0.15, 0.1, 0.1)).translate((0.9, 0.0, 1.0))
+    total = 2.0 + small.volume()
+    merged = fr.merge_fragments([big_a, small, big_b], total, min_volume_fraction=0.01, max_parts=10)
+    assert len(merged) == 2
+    lo = np.array([np.asarray(m.bounding_box())[0] for m in merged])
+    into_a = merged[int(np.argmin(lo))]
+    np.testing.assert_allclose(into_a.volume(), 1.0 + 0.15 * 0.1 * 0.1, rtol=1e-9)
+    np.testing.assert_allclose(sum(m.volume() for m in merged), total, rtol=1e-12)
+    assert len(into_a.decompose()) == 1
+
+
+def test_isolated_fragment_that_is_not_debris_is_an_error():
+    a = mf.Manifold.cube((1.0, 1.0, 1.0))
+    far = mf.Manifold.cube((0.1, 0.1, 0.1)).translate((5.0, 0, 0))
+    with pytest.raises(fr.FractureError):
+        fr.merge_fragments([a, far], 1.001, min_volume_fraction=0.01, max_parts=5)
+
+
+def test_interior_points_are_inside():
+    solid = make_shape("Bowl", np.random.default_rng(0))
+    pts = fr.interior_points(solid, 50, np.random.default_rng(0))
+    mesh = trimesh.Trimesh(*to_arrays(solid), process=False)
+    assert pts.shape == (50, 3) and mesh.contains(pts).all()
