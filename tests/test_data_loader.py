@@ -381,3 +381,10 @@ def test_sampling_cost_is_small(bb):
     t = time.perf_counter()
     ds.batch(range(5))
     assert time.perf_counter() - t < 0.5  # 5 objects x <= 8 parts x 512 points from cached meshes
+
+
+def test_open_dataset_asks_for_a_subset_when_ambiguous(bb):
+    (bb / "mating.train.txt").write_text("")
+    with pytest.raises(L.LayoutError, match="several subsets"):
+        L.open_dataset(bb)
+    assert len(L.open_dataset(bb, subset="everyday", max_parts=8)) == 5

@@ -49,7 +49,7 @@ GENERATOR_VERSION = "1.0"
 TASKS = ("mating", "fracture")
 DEFAULTS = {
     "mating": {"num_shapes": 280, "cuts_per_shape": 8},
-    "fracture": {"num_shapes": 280, "cuts_per_shape": 4},
+    "fracture": {"num_shapes": 280, "cuts_per_shape": 8},
 }
 """Default benchmark sizes per task (20 shapes per category x 14 categories)."""
 

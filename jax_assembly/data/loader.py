@@ -244,8 +244,10 @@ def _count_nonmanifold_edges(verts, faces) -> int:
     triangle soup) is first welded at exactly coincident positions and counted again.
     """
     def over_used(f):
-        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        _, counts = np.unique(edges, axis=0, return_counts=True)
+        e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).astype(np.int64)
+        keys = np.sort(np.minimum(e[:, 0], e[:, 1]) * (int(f.max()) + 1) + np.maximum(e[:, 0], e[:, 1]))
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+        counts = np.diff(np.r_[starts, len(keys)])
         return int((counts > 2).sum()), bool((counts == 1).any())
 
     n_bad, has_open = over_used(faces)
@@ -257,31 +259,37 @@ def _count_nonmanifold_edges(verts, faces) -> int:
 
 # ----------------------------------------------------------------------------- surfaces
 class _Surface:
-    """Sampling data of one fragment: triangle origins/edges + area CDF, or raw points."""
+    """Sampling data of one fragment: vertices, triangles and area CDF, or raw points.
 
-    __slots__ = ("origin", "e1", "e2", "cdf", "points")
+    Kept compact (float64 vertices, int32 triangles, float32 CDF: ~28 bytes per triangle) so
+    a whole benchmark's meshes fit in memory.
+    """
+
+    __slots__ = ("verts", "faces", "cdf", "points")
 
     def __init__(self, frag: Fragment):
         if frag.faces is None:
             self.points = frag.verts
-            self.origin = self.e1 = self.e2 = self.cdf = None
+            self.verts = self.faces = self.cdf = None
             return
         self.points = None
-        a, b, c = (frag.verts[frag.faces[:, i]] for i in range(3))
-        self.origin, self.e1, self.e2 = a, b - a, c - a
+        self.verts = np.ascontiguousarray(frag.verts, np.float64)
+        self.faces = np.ascontiguousarray(frag.faces, np.int32)
         cdf = np.cumsum(_face_areas(frag.verts, frag.faces))
-        self.cdf = cdf / cdf[-1]
+        self.cdf = (cdf / cdf[-1]).astype(np.float32)
 
     def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """``n`` points, float64 [n, 3]: area-weighted uniform on the surface."""
         if self.points is not None:
             m = len(self.points)
             return self.points[rng.choice(m, n, replace=m < n)]
-        tri = np.minimum(np.searchsorted(self.cdf, rng.random(n), side="right"), len(self.cdf) - 1)
+        r = rng.random(n, dtype=np.float32)
+        tri = self.faces[np.minimum(np.searchsorted(self.cdf, r, side="right"), len(self.cdf) - 1)]
+        a, b, c = self.verts[tri[:, 0]], self.verts[tri[:, 1]], self.verts[tri[:, 2]]
         u, v = rng.random((2, n))
         flip = u + v > 1.0  # fold the unit square onto the triangle
         u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
-        return self.origin[tri] + u[:, None] * self.e1[tri] + v[:, None] * self.e2[tri]
+        return a + u[:, None] * (b - a) + v[:, None] * (c - a)
 
 
 _SURFACE_CACHE: dict = {}
@@ -679,14 +687,16 @@ def open_dataset(root, subset: str | None = None, split: str = "train", layout: 
                  **dataset_kwargs) -> AssemblyDataset:
     """Open ``root`` in the given ``layout`` (``breaking_bad``, ``nsm``, ``folder`` or
     ``auto``: Breaking Bad if a ``<subset>.<split>.txt`` split file exists, else NSM if any
-    ``partA`` file exists, else plain folders). ``subset`` defaults to ``everyday`` for the
-    Breaking Bad layout."""
+    ``partA`` file exists, else plain folders). Without ``subset``, the only subset with a
+    ``<subset>.<split>.txt`` file is used (:class:`LayoutError` if there are several)."""
     root = Path(root)
     if layout == "auto":
         if subset is None:
             names = sorted(p.name[: -len(f".{split}.txt")] for p in root.glob(f"*.{split}.txt"))
             names += sorted(p.name[: -len(f".{split}.txt")] for p in root.glob(f"data_split/*.{split}.txt"))
-            subset = names[0] if len(names) == 1 else ("everyday" if "everyday" in names else None)
+            if len(names) > 1:
+                raise LayoutError(f"{root} holds several subsets ({', '.join(names)}); pass subset=", root)
+            subset = names[0] if names else None
         if subset is not None and any(c.is_file() for c in (root / f"{subset}.{split}.txt",
                                                            root / "data_split" / f"{subset}.{split}.txt")):
             layout = "breaking_bad"
