@@ -150,10 +150,11 @@ def _natural_key(path) -> list:
 
 
 def _read_points_file(path: Path) -> np.ndarray:
-    if path.suffix == ".npy":
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
         arr = np.load(path, allow_pickle=False)
     else:
-        delim = "," if path.suffix == ".csv" else None
+        delim = "," if suffix == ".csv" else None
         arr = np.loadtxt(path, delimiter=delim, ndmin=2)
     arr = np.asarray(arr, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] < 3:
@@ -208,8 +209,6 @@ def read_fragment(path, *, check_manifold: bool = True) -> Fragment:
                 faces = None
         else:
             raise ValueError(f"unsupported file type {path.suffix!r}")
-    except MeshError:
-        raise
     except Exception as exc:  # any parser failure: report it against the file
         raise MeshError(f"{path}: unreadable ({type(exc).__name__}: {exc})", path, "unreadable") from exc
     if len(verts) == 0 or (faces is not None and len(faces) == 0):
@@ -421,6 +420,8 @@ class AssemblyDataset:
                  check_manifold: bool = True, skipped: SkipSummary | None = None, name: str = "dataset"):
         if rotation not in ROTATION_MODES:
             raise ValueError(f"unknown rotation mode {rotation!r}; choose from {', '.join(ROTATION_MODES)}")
+        if seed < 0:
+            raise ValueError(f"seed must be >= 0, got {seed}")
         if not 1 <= min_parts <= max_parts:
             raise ValueError(f"need 1 <= min_parts <= max_parts, got {min_parts}, {max_parts}")
         self.num_points, self.min_parts, self.max_parts = int(num_points), int(min_parts), int(max_parts)
