@@ -168,3 +168,17 @@ def test_make_data_cli_end_to_end(tmp_path):
     assert mine == _files(ref)
     bad = subprocess.run(cmd[:3] + ["nonsense"] + cmd[4:], capture_output=True, text=True, env=env, timeout=60)
     assert bad.returncode == 2 and "invalid choice" in bad.stderr
+
+
+def test_failed_sample_is_recorded_and_not_retried(tmp_path, monkeypatch):
+    real = gen._make_sample
+    monkeypatch.setattr(gen, "_make_sample", lambda job, solid: (None, "forced failure") if job.k == 1
+                        else real(job, solid))
+    kw = dict(categories=["Box"], cuts_per_shape=2, workers=1, progress=False, val_fraction=0.0)
+    rep = gen.generate_benchmark("mating", tmp_path, 1, seed=0, **kw)
+    assert rep.written == 1 and rep.failed == [("mating/Box/box_0000/fractured_1", "forced failure")]
+    monkeypatch.setattr(gen, "_make_sample", lambda job, solid: pytest.fail("must not be retried"))
+    rep = gen.generate_benchmark("mating", tmp_path, 1, seed=0, **kw)
+    assert rep.existing == 1 and rep.failed == [("mating/Box/box_0000/fractured_1", "forced failure")]
+    ds = load_breaking_bad(tmp_path, "mating", "train", max_parts=2)
+    assert [r.sample_id for r in ds.records] == ["mating/Box/box_0000/fractured_0"]

@@ -16,8 +16,9 @@ Determinism: every shape and every sample has its own seed derived from ``(seed,
 category, shape index, k)``, so the same seed gives byte-identical files whatever the number
 of workers or the order of completion. Each sample is written into a hidden temporary folder
 and renamed into place when complete, so a crash never leaves a half-written sample, and a
-rerun skips samples that already exist (resumable). Concurrent runs into one folder are not
-supported.
+rerun skips samples that already exist (resumable). A sample whose cut / fracture attempts
+all fail leaves a hidden ``.fractured_<k>.failed`` note with the reason and is not retried
+(the same seed would fail again). Concurrent runs into one folder are not supported.
 """
 from __future__ import annotations
 
@@ -198,7 +199,8 @@ def _run_job(args) -> tuple[str, str, str]:
     if not obj_path.exists():
         atomic_write_text(obj_path, format_obj(*to_arrays(solid), header=f"{job.shape_id} canonical frame"))
     pieces, meta = _make_sample(job, solid)
-    if pieces is None:
+    if pieces is None:  # deterministic: the same seed fails again, so remember it
+        atomic_write_text(_failed_marker(shape_dir, job.k), meta + "\n")
         return sample_id, "failed", meta
     tmp = shape_dir / f".tmp-fractured_{job.k}-{os.getpid()}"
     if tmp.exists():
@@ -230,6 +232,11 @@ def _run_job(args) -> tuple[str, str, str]:
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     os.rename(tmp, final)
     return sample_id, "written", ""
+
+
+def _failed_marker(shape_dir: Path, k: int) -> Path:
+    """File recording that sample ``k`` of a shape could not be generated (and why)."""
+    return shape_dir / f".fractured_{k}.failed"
 
 
 def _write_piece(path, verts, faces, header):
@@ -269,8 +276,9 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
       max_tries: attempts per sample before it is recorded as failed (default 50 / 10).
       subset: folder name (default: the task name).
       progress: show a tqdm bar.
-    Returns a :class:`GenerationReport`; samples that already exist are skipped, so calling
-    this on a complete benchmark only verifies it and rewrites the split files.
+    Returns a :class:`GenerationReport`; samples that already exist (or are known to fail)
+    are skipped, so calling this on a complete benchmark takes about a second and only
+    rewrites the split files.
     Raises ``ValueError`` if ``out`` holds a benchmark generated with other parameters.
     """
     if task not in TASKS:
@@ -315,11 +323,15 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
     report = GenerationReport(task=task, root=str(root), subset=subset, planned=len(jobs))
     done_shapes = set()
     todo = []
-    for item in jobs:  # finished samples are skipped here, before any worker starts
+    for item in jobs:  # finished (or known-failed) samples are skipped before any worker starts
         job = item[1]
-        if (root / job.subset / job.category / job.shape_id / f"fractured_{job.k}").is_dir():
+        shape_dir = root / job.subset / job.category / job.shape_id
+        if (shape_dir / f"fractured_{job.k}").is_dir():
             report.existing += 1
             done_shapes.add(f"{job.subset}/{job.category}/{job.shape_id}")
+        elif _failed_marker(shape_dir, job.k).is_file():
+            reason = _failed_marker(shape_dir, job.k).read_text().strip()
+            report.failed.append((f"{job.subset}/{job.category}/{job.shape_id}/fractured_{job.k}", reason))
         else:
             todo.append(item)
     jobs = todo
