@@ -5,9 +5,35 @@ Public API::
     import jax_assembly as ja
     params = ja.init_params(key, config)
     rotations, translations = ja.assemble(params, parts_BxPxNx3, mask_BxP, config)
+    params, config = ja.load_checkpoint("mating")   # a shipped checkpoint, or a run directory
+
+Submodules and the functions above are imported lazily, so that e.g. the data
+package's worker processes do not pay for importing jax.
 """
+import importlib
+
+from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig, default_config  # noqa: F401
+
 __version__ = "0.1.0"
 
-from . import config, geometry, graph, vn  # noqa: F401
-from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig, default_config  # noqa: F401
-from .model import assemble, forward, init_params  # noqa: F401
+_SUBMODULES = ("bench", "cli", "data", "geometry", "graph", "losses", "metrics", "model", "presets", "render",
+               "testing", "train", "vn", "pretrained")
+_FUNCTIONS = {
+    "assemble": "model", "init_params": "model", "forward": "model",
+    "load_checkpoint": "train.checkpoint",
+}
+
+__all__ = ["Config", "DataConfig", "LossConfig", "ModelConfig", "TrainConfig", "default_config",
+           *_FUNCTIONS, *_SUBMODULES]
+
+
+def __getattr__(name):
+    if name in _FUNCTIONS:
+        return getattr(importlib.import_module(f".{_FUNCTIONS[name]}", __name__), name)
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'jax_assembly' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

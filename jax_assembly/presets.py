@@ -63,7 +63,8 @@ def smoke() -> Config:
                         disc_points=64, dgcnn_channels=8)
     return Config(
         name="smoke", model=model,
-        data=DataConfig(task="mating", root="data/smoke", num_shapes=14, cuts_per_shape=1, min_parts=2, max_parts=2,
+        data=DataConfig(task="mating", root="data/smoke", num_shapes=28, cuts_per_shape=1, val_fraction=0.5,
+                        min_parts=2, max_parts=2,
                         num_points=32, batch_size=4, eval_batch_size=4),
         train=TrainConfig(steps=4, lr=1e-3, log_every=2, eval_every=2, ckpt_every=2),
     )

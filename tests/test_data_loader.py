@@ -154,6 +154,11 @@ def test_prefetch_gives_the_same_batches_and_drop_last(bb):
             np.testing.assert_array_equal(p[k], t[k])
     dropped = list(ds.batches(2, epoch=1, drop_last=True))
     assert [len(b["num_parts"]) for b in dropped] == [2, 2] and ds.num_batches(2, drop_last=True) == 2
+    resumed = list(ds.batches(2, epoch=1, start=1))  # mid-epoch resume skips batch 0 without sampling it
+    assert len(resumed) == 2
+    for p, r in zip(plain[1:], resumed):
+        for k in p:
+            np.testing.assert_array_equal(p[k], r[k])
     it = ds.batches(1, epoch=0, prefetch=2)
     next(it)
     it.close()  # closing early must not hang

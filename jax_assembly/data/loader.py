@@ -510,8 +510,9 @@ class AssemblyDataset:
         return len(self) // batch_size if drop_last else -(-len(self) // batch_size)
 
     def batches(self, batch_size: int, epoch: int = 0, *, shuffle: bool = True, drop_last: bool = False,
-                prefetch: int = 2, threads: int = 1):
-        """Iterate over the batches of one epoch.
+                prefetch: int = 2, threads: int = 1, start: int = 0):
+        """Iterate over the batches of one epoch, from batch index ``start`` on (to resume
+        mid-epoch without sampling the skipped batches).
 
         ``prefetch`` batches are prepared ahead by ``threads`` background threads (0: build
         them in the caller's thread). Batches come out in order; the result is identical for
@@ -521,6 +522,7 @@ class AssemblyDataset:
         chunks = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
         if drop_last and chunks and len(chunks[-1]) < batch_size:
             chunks.pop()
+        chunks = chunks[start:]
         if prefetch <= 0:
             for idx in chunks:
                 yield self.batch(idx, epoch)

@@ -17,22 +17,24 @@ def _split_file(dcfg: DataConfig, split: str) -> str:
 
 
 def ensure_benchmark(dcfg: DataConfig, log: Callable[[str], None] = print, progress: bool = True) -> str:
-    """The dataset root; generates the synthetic benchmark there first when it is missing
-    and ``dcfg.generate`` is set (resumable: an interrupted generation continues)."""
+    """The dataset root. With ``dcfg.generate`` (synthetic tasks) the benchmark is
+    generated there first, or completed if an earlier generation was interrupted;
+    on a complete benchmark this only verifies it (about a second)."""
     from ..data import generate_benchmark
 
     root = os.path.abspath(dcfg.root)
     done = os.path.isfile(_split_file(dcfg, "train")) and os.path.isfile(_split_file(dcfg, "val"))
-    if done and not dcfg.generate:
+    if not dcfg.generate:
+        if not done and dcfg.layout in ("auto", "breaking_bad"):
+            raise FileNotFoundError(
+                f"no {dcfg.subset_name!r} benchmark under {root} (expected {dcfg.subset_name}.train.txt); "
+                "generate it with bin/make-data or set data.generate=True")
         return root
-    if not done and not dcfg.generate:
-        raise FileNotFoundError(
-            f"no {dcfg.subset_name!r} benchmark under {root} (expected {dcfg.subset_name}.train.txt); "
-            "generate it with bin/make-data or set data.generate=True")
     if dcfg.task not in ("mating", "fracture"):
-        return root
+        raise ValueError(f"data.generate=True needs data.task 'mating' or 'fracture', got {dcfg.task!r}")
     if not done:
-        log(f"generating the synthetic {dcfg.task} benchmark ({dcfg.num_shapes} shapes) in {root}")
+        log(f"generating the synthetic {dcfg.task} benchmark ({dcfg.num_shapes} shapes x "
+            f"{dcfg.cuts_per_shape} samples) in {root}")
     report = generate_benchmark(
         dcfg.task, root, num_shapes=dcfg.num_shapes, seed=dcfg.gen_seed, cuts_per_shape=dcfg.cuts_per_shape,
         min_parts=dcfg.min_parts, max_parts=dcfg.max_parts, val_fraction=dcfg.val_fraction,
@@ -49,7 +51,7 @@ def open_split(dcfg: DataConfig, split: str, *, seed: int = 0, rotation: str | N
     return open_dataset(
         dcfg.root, subset=dcfg.subset_name, split=split, layout=dcfg.layout,
         num_points=dcfg.num_points, min_parts=dcfg.min_parts, max_parts=dcfg.max_parts,
-        rotation=rotation or dcfg.rotation, seed=seed, limit=limit or None, name=f"{dcfg.subset_name}/{split}")
+        rotation=rotation or dcfg.rotation, seed=seed, limit=limit or None)
 
 
 class DatasetBatchSource:

@@ -1,0 +1,68 @@
+"""bin/train and bin/eval end to end on the smoke config (tiny generated data, temp dirs)."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jax_assembly.cli import eval_main, train_main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("cli")
+    workdir = str(base / "run")
+    args = ["--config", os.path.join(ROOT, "configs", "smoke.py"), "--workdir", workdir,
+            "--set", f"data.root={base / 'data'}", "--no-progress"]
+    return base, workdir, args
+
+
+def test_train_end_to_end_prints_table_and_writes_outputs(run, capsys):
+    base, workdir, args = run
+    train_main(args)
+    out = capsys.readouterr().out
+    assert "PA %" in out and "RMSE(R) deg" in out and "overall" in out
+    for name in ("metrics.jsonl", "results.json", "config.json"):
+        assert os.path.isfile(os.path.join(workdir, name)), name
+    recs = [json.loads(l) for l in open(os.path.join(workdir, "metrics.jsonl"))]
+    assert {r["split"] for r in recs} == {"train", "val"}
+    assert max(r["step"] for r in recs) == 4
+    res = json.load(open(os.path.join(workdir, "results.json")))
+    assert 0.0 <= res["overall"]["pa"] <= 1.0 and res["per_category"]
+    assert os.path.isdir(os.path.join(workdir, "checkpoints", "4"))
+    # running again finds the finished run and resumes from its last step
+    train_main(args)
+    assert "resumed from step 4" in capsys.readouterr().out
+
+
+def test_eval_prints_table_and_writes_json(run, capsys):
+    base, workdir, args = run
+    if not os.path.isdir(os.path.join(workdir, "checkpoints")):
+        train_main(args)
+        capsys.readouterr()
+    out_json = str(base / "eval.json")
+    eval_main(["--workdir", workdir, "--out", out_json, "--render", "1"])
+    out = capsys.readouterr().out
+    assert "PA %" in out and "smoke" in out
+    doc = json.load(open(out_json))
+    assert set(doc["table"]["overall"]) >= {"RMSE(R) deg", "GD rad", "RMSE(T) x1e-2", "PA %", "CD x1e-3"}
+    assert doc["meta"]["split"] == "val"
+    renders = os.listdir(str(base / "renders_val"))
+    assert len(renders) == 1 and renders[0].endswith(".png")
+
+
+def test_unknown_set_key_is_rejected_clearly():
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "train"), "--set", "model.widht=3"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert "unknown config key 'model.widht'" in res.stderr and "model.k" in res.stderr
+
+
+def test_bad_set_value_is_rejected_clearly(capsys):
+    with pytest.raises(SystemExit) as e:
+        train_main(["--set", "train.steps=many"])
+    assert e.value.code == 2
+    assert "bad value for train.steps" in capsys.readouterr().err
