@@ -20,7 +20,7 @@ _SUBMODULES = ("bench", "cli", "data", "geometry", "graph", "losses", "metrics",
                "testing", "train", "vn", "pretrained")
 _FUNCTIONS = {
     "assemble": "model", "init_params": "model", "forward": "model",
-    "load_checkpoint": "train.checkpoint",
+    "load_checkpoint": "train.checkpoint", "compiler_options": "_jit",
 }
 
 __all__ = ["Config", "DataConfig", "LossConfig", "ModelConfig", "TrainConfig", "default_config",

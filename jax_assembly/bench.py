@@ -60,13 +60,14 @@ def matmul_peak(n=2048, reps=5):
 
 def _bench_train(config, B, P, reps):
     import jax
+    from ._jit import jit
     from .losses import generator_loss
     from .train import create_state
     from .train.step import train_step
 
     batch = jax.device_put(_synthetic_batch(B, P, config.data.num_points))
     state = create_state(jax.random.PRNGKey(0), config)
-    step = jax.jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
+    step = jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
     t0 = time.perf_counter()
     compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
@@ -81,8 +82,8 @@ def _bench_train(config, B, P, reps):
     t_step = _median_time(one, reps)
     key = jax.random.PRNGKey(1)
     params = holder["s"].params
-    fwd = jax.jit(lambda p, b: generator_loss(p, b, key, config)[0])
-    grad = jax.jit(jax.grad(lambda g, d, b: generator_loss({"gen": g, "disc": d}, b, key, config)[0]))
+    fwd = jit(lambda p, b: generator_loss(p, b, key, config)[0])
+    grad = jit(jax.grad(lambda g, d, b: generator_loss({"gen": g, "disc": d}, b, key, config)[0]))
     jax.block_until_ready(fwd(params, batch))
     jax.block_until_ready(grad(params["gen"], params["disc"], batch))
     t_fwd = _median_time(lambda: fwd(params, batch), reps)
@@ -143,7 +144,8 @@ from jax_assembly.train.step import train_step
 config = from_dict(json.loads({cfg!r}))
 batch = jax.device_put(_synthetic_batch({B}, {P}, config.data.num_points))
 state = create_state(jax.random.PRNGKey(0), config)
-step = jax.jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
+from jax_assembly._jit import jit
+step = jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
 for _ in range(2):
     state, m = step(state, batch)
 jax.block_until_ready(m)

@@ -32,6 +32,7 @@ class ModelConfig:
     norm: str = "instance_rms"       # VN norm of per-point layers (see jax_assembly.vn.norm_apply)
     head_norm: str = "layer_rms"     # VN norm of per-part layers (std-feature head, VN pose head)
     dgcnn_channels: int = 64         # baseline: scalar channels of the edge convolutions
+    encoder_chunk: int = 0           # >0: encode parts this many at a time, rematerialised (less memory)
     corr: bool = True                # part correlation H_i (False: the "w/o Corr" ablation)
     rot_head: str = "mlp"            # "mlp" (paper, not equivariant) | "vn" (exactly equivariant)
     regressor_widths: Tuple[int, ...] = (512, 256)

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._jit import jit
 from .geometry import random_rotation
 
 __all__ = ["rotate_vectors", "equivariance_error", "invariance_error", "assert_equivariant", "assert_invariant"]
@@ -30,7 +31,7 @@ def invariance_error(fn, x_xCx3, Q_3x3):
 
 
 def _check(err_fn, fn, x, key, num_rotations, atol, what):
-    fn = jax.jit(fn)
+    fn = jit(fn)
     Qs = random_rotation(key, (num_rotations,))
     errs = [err_fn(fn, x, Qs[i]) for i in range(num_rotations)]
     worst = float(np.max(errs))

@@ -246,3 +246,16 @@ def test_default_parameter_count():
     p = ja.init_params(jax.random.PRNGKey(0), cfg)
     n = sum(x.size for x in jax.tree_util.tree_leaves(p))
     assert 2.9e6 < n < 3.3e6
+
+
+def test_cpu_compiler_options_probe_and_nested_use():
+    from jax_assembly._jit import compiler_options, jit
+    opts = compiler_options()
+    if jax.default_backend() == "cpu":
+        assert opts is None or "xla_cpu_experimental_ynn_fusion_type" in opts
+    f = jit(lambda x: jnp.sin(x) * 2)
+    x = jnp.linspace(0, 1, 5)
+    np.testing.assert_allclose(np.asarray(f(x)), np.sin(np.asarray(x)) * 2, rtol=1e-6)
+    # nested inside the caller's jit and vmap the options are left to the outer jit
+    np.testing.assert_allclose(np.asarray(jax.jit(f)(x)), np.asarray(f(x)), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.vmap(f)(x)), np.asarray(f(x)), rtol=1e-6)

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import geometry
+from .._jit import jit
 from ..config import Config, ModelConfig
 from .correlation import correlate, g_proj_init
 from .encoder import encoder_apply, encoder_init
@@ -68,9 +69,28 @@ def validate_inputs(parts, mask):
 
 
 def encode_parts(gen, pts_BxPxNx3, cfg):
-    """Encode every part (vmapped over objects and parts) -> ``(F, inv)`` ``[B, P, f, 3]``."""
-    enc = functools.partial(encoder_apply, cfg=cfg)
-    return jax.vmap(jax.vmap(enc, in_axes=(None, 0)), in_axes=(None, 0))(gen["encoder"], pts_BxPxNx3)
+    """Encode every part -> ``(F, inv)`` ``[B, P, f, 3]``.
+
+    By default all parts are encoded in one vmapped call (fastest). With
+    ``cfg.encoder_chunk = c > 0`` the ``B * P`` parts are encoded ``c`` at a time in
+    a ``lax.map`` whose body is rematerialised, so the backward pass holds one
+    chunk's activations instead of the whole batch's (peak memory / ~B*P/c, for
+    ~1.3x the time).
+    """
+    enc = jax.vmap(functools.partial(encoder_apply, cfg=cfg), in_axes=(None, 0))
+    B, P = pts_BxPxNx3.shape[:2]
+    n, c = B * P, cfg.encoder_chunk
+    flat = pts_BxPxNx3.reshape((n,) + pts_BxPxNx3.shape[2:])
+    if c <= 0 or c >= n:
+        F, inv = enc(gen["encoder"], flat)
+    else:
+        pad = (-n) % c
+        if pad:
+            flat = jnp.concatenate([flat, jnp.zeros((pad,) + flat.shape[1:], flat.dtype)])
+        body = jax.checkpoint(lambda x: enc(gen["encoder"], x))
+        F, inv = jax.lax.map(body, flat.reshape((-1, c) + flat.shape[1:]))
+        F, inv = F.reshape((-1,) + F.shape[2:])[:n], inv.reshape((-1,) + inv.shape[2:])[:n]
+    return F.reshape((B, P) + F.shape[1:]), inv.reshape((B, P) + inv.shape[1:])
 
 
 def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
@@ -112,7 +132,7 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
+@functools.partial(jit, static_argnames=("config",))
 def _assemble_batched(params, parts, mask, config):
     out = forward(params, parts, mask, config)
     return out["rot"], out["trans"]
@@ -126,7 +146,9 @@ def assemble(params, parts, mask, config):
     ``rotations[b, p] @ x + translations[b, p]`` places every input point ``x``
     of part ``p`` in the assembled object's frame. Unbatched ``[P, N, 3]`` /
     ``[P]`` inputs give unbatched outputs. Jit-compiled (``config`` is static and
-    hashable); works inside the caller's ``jax.jit`` and ``jax.vmap``.
+    hashable); works inside the caller's ``jax.jit`` and ``jax.vmap`` (on CPU, pass
+    ``compiler_options=jax_assembly.compiler_options()`` to your ``jax.jit`` to keep the
+    speed-up this function's own compilation gets, see :mod:`jax_assembly._jit`).
     Inference uses no statistics of other samples.
     """
     parts = jnp.asarray(parts, jnp.float32)

@@ -9,6 +9,7 @@ from typing import Iterable
 import jax
 import numpy as np
 
+from .._jit import jit
 from ..config import Config
 from ..metrics import METRIC_NAMES, object_metrics
 from ..model import forward
@@ -27,7 +28,7 @@ TABLE_COLUMNS = (
 )
 
 
-@functools.partial(jax.jit, static_argnames="config")
+@functools.partial(jit, static_argnames="config")
 def _predict_and_score(params, batch, config):
     out = forward(params, batch["points"], batch["mask"], config.model)
     m = object_metrics(batch["points"], batch["mask"], out["rot"], out["trans"], batch["rot"], batch["trans"])

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from .._jit import jit
 from ..config import Config
 from ..losses import discriminator_loss, generator_loss
 from .state import TrainState, make_optimizers, make_schedule
@@ -69,14 +70,14 @@ def make_train_step(config: Config, mesh=None):
     """
     fn = functools.partial(train_step, config=config)
     if mesh is None:
-        return jax.jit(fn, donate_argnums=0)
+        return jit(fn, donate_argnums=0)
     from jax.sharding import NamedSharding, PartitionSpec as P
     rep = NamedSharding(mesh, P())
     data = NamedSharding(mesh, P("data"))
-    return jax.jit(fn, donate_argnums=0, in_shardings=(rep, data), out_shardings=(rep, rep))
+    return jit(fn, donate_argnums=0, in_shardings=(rep, data), out_shardings=(rep, rep))
 
 
-@functools.partial(jax.jit, static_argnames="config")
+@functools.partial(jit, static_argnames="config")
 def eval_loss(params, batch, key, config: Config):
     """Generator loss terms on a batch without updating anything."""
     total, (terms, _) = generator_loss(params, batch, key, config)
