@@ -8,7 +8,7 @@ import logging
 import os
 import sys
 
-__all__ = ["setup_runtime", "resolve_config", "train_main", "eval_main"]
+__all__ = ["setup_runtime", "resolve_config", "train_main", "eval_main", "assemble_main"]
 
 
 def setup_runtime(cache_dir: str | None = None):
@@ -121,3 +121,43 @@ def eval_main(argv=None):
             render_assembly_comparison(png, s["points"], s["mask"], result["rot"][i], result["trans"][i],
                                        s["rot"], s["trans"], title=s["sample_id"])
         print(f"rendered {min(args.render, len(ds))} samples to {rdir}")
+
+
+def assemble_main(argv=None):
+    p = argparse.ArgumentParser(
+        prog="bin/assemble",
+        description="Assemble a folder of fragment meshes (obj/ply/stl/off/glb) or point clouds (ply/xyz/npy/csv), "
+                    "each in any pose and units. Writes the assembled mesh (parts coloured), each fragment's pose "
+                    "in the input units (poses.json) and a before/after picture.")
+    p.add_argument("fragments", help="folder of fragment files")
+    p.add_argument("--checkpoint", help="run directory, checkpoint directory or shipped name "
+                   "(default: 'mating' for two fragments, else 'fracture')")
+    p.add_argument("--out", help="output folder (default: <fragments>_assembled)")
+    p.add_argument("--seed", type=int, default=0, help="surface-sampling seed")
+    p.add_argument("--no-picture", action="store_true", help="skip the before/after PNG")
+    args = p.parse_args(argv)
+    from .fragments import AssemblyInputError, assemble_fragments, load_fragment_set, write_outputs
+    try:
+        fset = load_fragment_set(args.fragments)
+    except AssemblyInputError as e:
+        _die(str(e))
+    setup_runtime()
+    from .pretrained import available
+    from .train import load_checkpoint
+    name = args.checkpoint
+    if name is None:
+        shipped = available()
+        name = "mating" if len(fset.fragments) == 2 and "mating" in shipped else "fracture"
+    try:
+        params, config = load_checkpoint(name)
+    except FileNotFoundError as e:
+        _die(str(e))
+    try:
+        R, t, _ = assemble_fragments(params, config, fset, seed=args.seed)
+    except AssemblyInputError as e:
+        _die(str(e))
+    out = args.out or os.path.normpath(args.fragments).rstrip(os.sep) + "_assembled"
+    paths = write_outputs(out, fset, R, t, checkpoint_name=f"{name} ({config.name})", render=not args.no_picture)
+    print(f"assembled {len(fset.fragments)} fragments with checkpoint {name!r}:")
+    for k, v in paths.items():
+        print(f"  {k}: {v}")

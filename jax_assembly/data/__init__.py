@@ -29,6 +29,7 @@ from .loader import (
     open_dataset,
     random_rotations,
     read_fragment,
+    sample_fragment,
 )
 from .shapes import CATEGORIES, make_shape
 
@@ -55,4 +56,5 @@ __all__ = [
     "open_dataset",
     "random_rotations",
     "read_fragment",
+    "sample_fragment",
 ]

@@ -61,6 +61,7 @@ from .meshutil import read_obj
 __all__ = [
     "MESH_SUFFIXES",
     "POINT_SUFFIXES",
+    "sample_fragment",
     "ROTATION_MODES",
     "DataError",
     "MeshError",
@@ -289,6 +290,12 @@ class _Surface:
         flip = u + v > 1.0  # fold the unit square onto the triangle
         u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
         return a + u[:, None] * (b - a) + v[:, None] * (c - a)
+
+
+def sample_fragment(frag: Fragment, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points float64 [n, 3] of a fragment: area-weighted surface samples of a mesh,
+    or a random subset (with replacement if it has fewer than ``n``) of a point cloud."""
+    return _Surface(frag).sample(n, rng)
 
 
 _SURFACE_CACHE: dict = {}

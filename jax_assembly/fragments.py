@@ -1,0 +1,143 @@
+"""Assemble a user's own fragment files: read, normalise jointly, predict, write results.
+
+Used by ``bin/assemble``. Units: fragments may be in any units and any poses. They
+are normalised together (centre of the union's bounding box to the origin,
+largest side to 1, as the training objects are), assembled, and every pose is
+converted back, so ``R @ x + t`` maps an input point ``x`` (input units) to its
+assembled position (input units, about the union's original centre).
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["AssemblyInputError", "FragmentSet", "load_fragment_set", "assemble_fragments", "write_outputs"]
+
+
+class AssemblyInputError(ValueError):
+    """The fragment folder cannot be assembled (the message says why)."""
+
+
+@dataclass
+class FragmentSet:
+    names: list            # file names, the JSON keys
+    fragments: list        # jax_assembly.data.Fragment, in input units
+    center: np.ndarray     # [3] normalisation centre (input units)
+    scale: float           # input units per normalised unit
+
+
+def load_fragment_set(folder) -> FragmentSet:
+    """Read every mesh / point-cloud file of ``folder`` (sorted by name) and the joint
+    normalisation. Raises :class:`AssemblyInputError` naming the offending file."""
+    from .data import DataError, read_fragment
+    from .data.loader import MESH_SUFFIXES, POINT_SUFFIXES
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise AssemblyInputError(f"{folder}: not a folder of fragment files")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    supported = MESH_SUFFIXES + POINT_SUFFIXES
+    unsupported = [p.name for p in files if p.suffix.lower() not in supported]
+    if unsupported:
+        raise AssemblyInputError(f"{folder}: unsupported file(s) {', '.join(unsupported)}; "
+                                 f"expected meshes ({' '.join(MESH_SUFFIXES)}) or point clouds ({' '.join(POINT_SUFFIXES)})")
+    if not files:
+        raise AssemblyInputError(f"{folder}: no fragment files")
+    frags = []
+    for p in files:
+        try:
+            frags.append(read_fragment(p, check_manifold=False))
+        except DataError as e:
+            raise AssemblyInputError(str(e)) from None
+    if len(frags) < 2:
+        raise AssemblyInputError(f"{folder}: only one fragment ({files[0].name}); assembly needs at least two")
+    allv = np.concatenate([f.verts for f in frags])
+    lo, hi = allv.min(0), allv.max(0)
+    scale = float((hi - lo).max())
+    if not scale > 0:
+        raise AssemblyInputError(f"{folder}: all fragments are a single point")
+    return FragmentSet([p.name for p in files], frags, (lo + hi) / 2, scale)
+
+
+def assemble_fragments(params, config, fset: FragmentSet, seed: int = 0):
+    """Poses in input units: ``(R [P, 3, 3], t [P, 3])`` (float64), plus the sampled
+    normalised input points ``[P, N, 3]`` the model saw."""
+    import jax_assembly as ja
+    from .data import sample_fragment
+
+    max_parts = config.data.max_parts
+    P = len(fset.fragments)
+    if P > max_parts:
+        raise AssemblyInputError(f"{P} fragments, but this checkpoint ({config.name}) was trained for at most "
+                                 f"{max_parts} parts; use a checkpoint trained with more (e.g. fracture20)")
+    rng = np.random.default_rng(seed)
+    n = config.data.num_points
+    pts = np.zeros((max_parts, n, 3), np.float32)
+    for i, f in enumerate(fset.fragments):
+        pts[i] = (sample_fragment(f, n, rng) - fset.center) / fset.scale
+    mask = np.arange(max_parts) < P
+    R, t = ja.assemble(params, pts, mask, config)
+    R = np.asarray(R, np.float64)[:P]
+    t = np.asarray(t, np.float64)[:P]
+    # normalised: y_n = R x_n + t with x_n = (x - c) / s; in input units y = s y_n + c
+    t_in = fset.scale * t + fset.center - np.einsum("pij,j->pi", R, fset.center)
+    return R, t_in, pts[:P]
+
+
+def _posed(frag, R, t):
+    return frag.verts @ R.T + t
+
+
+def write_outputs(out_dir, fset: FragmentSet, R, t, checkpoint_name: str = "", render: bool = True):
+    """Write ``assembled.ply`` (all parts, coloured), ``poses.json`` and ``before_after.png``;
+    returns their paths."""
+    import trimesh
+
+    from .render import part_colors, render_panels
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    colors = (np.asarray(part_colors(len(fset.fragments))) * 255).astype(np.uint8)
+    meshes, clouds = [], []
+    for i, f in enumerate(fset.fragments):
+        v = _posed(f, R[i], t[i])
+        rgba = np.concatenate([colors[i], [255]]).astype(np.uint8)
+        if f.is_point_cloud:
+            clouds.append((v, np.tile(rgba, (len(v), 1))))
+        else:
+            m = trimesh.Trimesh(v, f.faces, process=False)
+            m.visual.face_colors = np.tile(rgba, (len(f.faces), 1))
+            meshes.append(m)
+    paths = {}
+    if meshes:
+        scene_mesh = trimesh.util.concatenate(meshes)
+        paths["assembled_mesh"] = str(out / "assembled.ply")
+        scene_mesh.export(paths["assembled_mesh"])
+    if clouds:
+        pc = trimesh.PointCloud(np.concatenate([c[0] for c in clouds]), colors=np.concatenate([c[1] for c in clouds]))
+        paths["assembled_points"] = str(out / ("assembled_points.ply"))
+        pc.export(paths["assembled_points"])
+    poses = {
+        "units": "input",
+        "convention": "assembled = R @ x + t for every point x of the fragment, in its file's coordinates",
+        "checkpoint": checkpoint_name,
+        "poses": {name: {"R": R[i].tolist(), "t": t[i].tolist()} for i, name in enumerate(fset.names)},
+    }
+    paths["poses"] = str(out / "poses.json")
+    with open(paths["poses"], "w") as fh:
+        json.dump(poses, fh, indent=2)
+    if render:
+        after = []
+        for i, f in enumerate(fset.fragments):
+            v = _posed(f, R[i], t[i])
+            after.append(trimesh.Trimesh(v, f.faces, process=False) if not f.is_point_cloud else v)
+        before = [trimesh.Trimesh(f.verts, f.faces, process=False) if not f.is_point_cloud else f.verts
+                  for f in fset.fragments]
+        paths["picture"] = str(out / "before_after.png")
+        render_panels(paths["picture"], [before, after], ["input fragments", "assembled"],
+                      suptitle=checkpoint_name or None)
+    return paths
