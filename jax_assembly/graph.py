@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from .geometry import pairwise_sq_dists
+from .vn import matmul_last  # channel mixing with a row-major VJP
 
 __all__ = [
     "knn",
@@ -88,6 +89,5 @@ def edge_linear(w_Ox2C, x_NxCx3, idx_Nxk, vec_axis=-1):
         yj = jnp.einsum("oc,ncd->nod", a, x_NxCx3)
         yi = jnp.einsum("oc,ncd->nod", b - a, x_NxCx3)
     else:
-        from .vn import _mix_last  # channel mixing with the row-major VJP
-        yj, yi = _mix_last(x_NxCx3, a), _mix_last(x_NxCx3, b - a)
+        yj, yi = matmul_last(x_NxCx3, a), matmul_last(x_NxCx3, b - a)
     return gather_neighbors(yj, idx_Nxk) + yi[:, None]

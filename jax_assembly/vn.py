@@ -50,7 +50,7 @@ __all__ = [
     "block_init", "block_apply",
     "mean_pool", "max_pool_init", "max_pool_apply",
     "std_feature_init", "std_feature_apply",
-    "invariant_norms",
+    "invariant_norms", "matmul_last",
 ]
 
 EPS = 1e-6
@@ -81,7 +81,7 @@ def _check_vn(x, c=None, name="vector feature", vec_axis=-1):
 
 
 @jax.custom_vjp
-def _mix_last(x, w):
+def matmul_last(x, w):
     """``x @ w.T`` over the last axis of ``x`` (any leading axes), with a hand-written VJP.
 
     XLA's autodiff of a dot with several leading axes contracts the weight
@@ -94,11 +94,11 @@ def _mix_last(x, w):
     return x @ w.T
 
 
-def _mix_last_fwd(x, w):
+def _matmul_last_fwd(x, w):
     return x @ w.T, (x, w)
 
 
-def _mix_last_bwd(res, dy):
+def _matmul_last_bwd(res, dy):
     x, w = res
     dy = jax.lax.optimization_barrier(dy)
     dy2 = dy.reshape(-1, dy.shape[-1])
@@ -107,14 +107,14 @@ def _mix_last_bwd(res, dy):
     return dx, dw
 
 
-_mix_last.defvjp(_mix_last_fwd, _mix_last_bwd)
+matmul_last.defvjp(_matmul_last_fwd, _matmul_last_bwd)
 
 
 def _mix(w, x, vec_axis):
     """Channel mixing ``y_o = sum_c w[o, c] x_c`` in either layout."""
     if vec_axis == -1:
         return jnp.einsum("oc,...cd->...od", w, x)
-    return _mix_last(x, w)
+    return matmul_last(x, w)
 
 
 # ----------------------------------------------------------------------------- linear

@@ -215,7 +215,7 @@ def test_channel_mixing_custom_gradient_matches_autodiff():
     x = jax.random.normal(k[0], (5, 7, 3, 4))
     w = jax.random.normal(k[1], (6, 4))
     g = jax.random.normal(k[2], (5, 7, 3, 6))
-    got = jax.grad(lambda x, w: jnp.sum(vn._mix_last(x, w) * g), (0, 1))(x, w)
+    got = jax.grad(lambda x, w: jnp.sum(vn.matmul_last(x, w) * g), (0, 1))(x, w)
     ref = jax.grad(lambda x, w: jnp.sum((x @ w.T) * g), (0, 1))(x, w)
     for a, b in zip(got, ref):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)

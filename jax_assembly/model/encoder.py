@@ -107,15 +107,19 @@ def _scalar_norm_act(p, y):
     return jax.nn.leaky_relu(y, 0.2)
 
 
+def _dense(x, w_IxO):
+    return vn.matmul_last(x, w_IxO.T)  # x @ w, with the row-major VJP
+
+
 def _scalar_edge_block(p, x_NxC, idx_Nxk):
     c = x_NxC.shape[-1]
     a, b = p["w"][:c], p["w"][c:]
-    y = jnp.take(x_NxC @ a, idx_Nxk, axis=0) + (x_NxC @ (b - a))[:, None]
+    y = jnp.take(_dense(x_NxC, a), idx_Nxk, axis=0) + _dense(x_NxC, b - a)[:, None]
     return _scalar_norm_act(p, y)
 
 
 def _scalar_block(p, x):
-    return _scalar_norm_act(p, x @ p["w"])
+    return _scalar_norm_act(p, _dense(x, p["w"]))
 
 
 def dgcnn_encoder_init(key, cfg):
