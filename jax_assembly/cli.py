@@ -84,6 +84,8 @@ def eval_main(argv=None):
     p.add_argument("--batch-size", type=int, help="evaluation batch size")
     p.add_argument("--out", help="results JSON (default: <workdir>/eval_<split>.json)")
     p.add_argument("--render", type=int, default=0, metavar="K", help="also render K samples to PNG")
+    p.add_argument("--equivariance", action="store_true",
+                   help="also measure how far the assembly moves when one input part is rotated")
     args = p.parse_args(argv)
     setup_runtime()
     from .config import override
@@ -105,7 +107,14 @@ def eval_main(argv=None):
     result = evaluate(params, config, eval_batches(ds, bs)(), keep_predictions=args.render > 0)
     summary = summarize(result)
     summary["meta"] = {"checkpoint": os.path.abspath(args.workdir), "split": args.split, "rotation": rotation,
-                       "data": os.path.abspath(d.root), "subset": d.subset_name}
+                       "data": os.path.abspath(d.root), "subset": d.subset_name, "rot_head": config.model.rot_head,
+                       "encoder": config.model.encoder}
+    if args.equivariance:
+        from .train.evaluate import equivariance_error
+        summary["equivariance"] = equivariance_error(params, config, eval_batches(ds, bs)())
+        e = summary["equivariance"]
+        print(f"rotating one input part moves its assembled points by {e['own_mean']:.2e} on average "
+              f"(max {e['own_max']:.2e}); other parts move by at most {e['others_max']:.2e}")
     print(format_table(summary, title=f"{config.name} on {d.subset_name}/{args.split} (rotation {rotation})"))
     out = args.out or os.path.join(args.workdir if os.path.isdir(args.workdir) else ".", f"eval_{args.split}.json")
     with open(out, "w") as f:

@@ -20,24 +20,25 @@ def _replace(config: Config, **sections) -> Config:
     return dataclasses.replace(config, **{k: dataclasses.replace(getattr(config, k), **v) for k, v in sections.items()})
 
 
-def mating() -> Config:
-    """Synthetic two-part mating (NSM-style heightfield cuts)."""
+def _benchmark(name, task, max_parts, batch_size, cuts_per_shape) -> Config:
+    # the release's optimiser (Adam 1e-3, cosine decay) with a short warm-up and clipping
     return Config(
-        name="mating",
-        data=DataConfig(task="mating", num_shapes=280, cuts_per_shape=8, min_parts=2, max_parts=2, batch_size=16),
+        name=name,
+        data=DataConfig(task=task, num_shapes=280, cuts_per_shape=cuts_per_shape, min_parts=2, max_parts=max_parts,
+                        batch_size=batch_size),
         train=TrainConfig(steps=6000, lr=1e-3, disc_lr=1e-4, schedule="cosine", warmup_steps=100, clip_norm=1.0,
                           eval_every=1000, ckpt_every=500),
     )
+
+
+def mating() -> Config:
+    """Synthetic two-part mating (NSM-style heightfield cuts)."""
+    return _benchmark("mating", "mating", max_parts=2, batch_size=16, cuts_per_shape=8)
 
 
 def fracture() -> Config:
     """Synthetic multi-part fractures, 2..8 pieces (the public release's protocol)."""
-    return Config(
-        name="fracture",
-        data=DataConfig(task="fracture", num_shapes=280, cuts_per_shape=4, min_parts=2, max_parts=8, batch_size=4),
-        train=TrainConfig(steps=6000, lr=1e-3, disc_lr=1e-4, schedule="cosine", warmup_steps=100, clip_norm=1.0,
-                          eval_every=1000, ckpt_every=500),
-    )
+    return _benchmark("fracture", "fracture", max_parts=8, batch_size=4, cuts_per_shape=8)
 
 
 def fracture20() -> Config:

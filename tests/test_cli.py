@@ -44,12 +44,12 @@ def test_eval_prints_table_and_writes_json(run, capsys):
         train_main(args)
         capsys.readouterr()
     out_json = str(base / "eval.json")
-    eval_main(["--workdir", workdir, "--out", out_json, "--render", "1"])
+    eval_main(["--workdir", workdir, "--out", out_json, "--render", "1", "--equivariance"])
     out = capsys.readouterr().out
     assert "PA %" in out and "smoke" in out
     doc = json.load(open(out_json))
     assert set(doc["table"]["overall"]) >= {"RMSE(R) deg", "GD rad", "RMSE(T) x1e-2", "PA %", "CD x1e-3"}
-    assert doc["meta"]["split"] == "val"
+    assert doc["meta"]["split"] == "val" and doc["equivariance"]["num_objects"] > 0
     renders = os.listdir(str(base / "renders_val"))
     assert len(renders) == 1 and renders[0].endswith(".png")
 

@@ -174,3 +174,20 @@ def test_data_parallel_matches_single_device():
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert "data" in out["sharded"]
     np.testing.assert_allclose(out["two"], out["one"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("head", ["mlp", "vn"])
+def test_equivariance_error_of_a_model(head):
+    from jax_assembly.train.evaluate import equivariance_error
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, rot_head=head))
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    data = bar_samples(4, seed=3)
+    batches = [{k: data[k] for k in ("points", "mask", "rot", "trans")}]
+    e = equivariance_error(params, cfg, batches)
+    assert e["num_objects"] == 4
+    assert e["others_max"] < 1e-4  # other parts never move: H_j is invariant to part 0's pose
+    if head == "vn":
+        assert e["own_max"] < 1e-4
+    else:
+        assert e["own_mean"] > 1e-3

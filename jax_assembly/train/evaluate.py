@@ -7,6 +7,7 @@ from collections import defaultdict
 from typing import Iterable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .._jit import jit
@@ -14,7 +15,7 @@ from ..config import Config
 from ..metrics import METRIC_NAMES, object_metrics
 from ..model import forward
 
-__all__ = ["evaluate", "summarize", "format_table", "TABLE_COLUMNS"]
+__all__ = ["evaluate", "summarize", "format_table", "summary_json", "equivariance_error", "TABLE_COLUMNS"]
 
 # (metric key, column title, scale)
 TABLE_COLUMNS = (
@@ -107,3 +108,44 @@ def summary_json(summary: dict) -> str:
     doc["table"] = {"overall": scaled(summary["overall"]),
                     "per_category": {c: scaled(v) for c, v in summary["per_category"].items()}}
     return json.dumps(doc, indent=2, sort_keys=True)
+
+
+@functools.partial(jit, static_argnames=("config",))
+def _equivariance_errors(params, batch, Q_Bx3x3, config):
+    """Rotate part 0 of every object about its centroid by ``Q``; return the mean
+    displacement of its assembled points (``[B]``) and the largest displacement of any
+    other part's assembled points (``[B]``)."""
+    pts, mask = batch["points"], batch["mask"]
+    out = forward(params, pts, mask, config.model)
+    c = jnp.mean(pts[:, 0], axis=1, keepdims=True)
+    rotated = pts.at[:, 0].set(jnp.einsum("bij,bnj->bni", Q_Bx3x3, pts[:, 0] - c) + c)
+    out_q = forward(params, rotated, mask, config.model)
+    A = jnp.einsum("bpij,bpnj->bpni", out["rot"], pts) + out["trans"][:, :, None]
+    A_q = jnp.einsum("bpij,bpnj->bpni", out_q["rot"], rotated) + out_q["trans"][:, :, None]
+    d = jnp.linalg.norm(A_q - A, axis=-1)                                   # B x P x N
+    own = jnp.mean(d[:, 0], axis=-1)
+    others = jnp.max(jnp.where(mask[:, 1:, None], d[:, 1:], 0.0), axis=(1, 2))
+    return own, others
+
+
+def equivariance_error(params, config: Config, batches: Iterable[dict], seed: int = 0) -> dict:
+    """How far the assembly moves when one input part is rotated (Haar-random, per object).
+
+    ``own``: mean displacement of the rotated part's assembled points (0 for an exactly
+    equivariant model); ``others``: the largest displacement of any other part's points
+    (0 for the paper's design, whatever the head). Units: the unit-box object scale.
+    """
+    from ..geometry import random_rotation
+
+    own, others = [], []
+    key = jax.random.PRNGKey(seed)
+    for i, batch in enumerate(batches):
+        arrays = {k: batch[k] for k in ("points", "mask", "rot", "trans")}
+        Q = random_rotation(jax.random.fold_in(key, i), (arrays["points"].shape[0],))
+        o, x = _equivariance_errors(params, arrays, Q, config)
+        keep = np.asarray(batch["mask"]).any(axis=1)
+        own.append(np.asarray(o)[keep])
+        others.append(np.asarray(x)[keep])
+    own, others = np.concatenate(own), np.concatenate(others)
+    return {"own_mean": float(own.mean()), "own_median": float(np.median(own)), "own_max": float(own.max()),
+            "others_max": float(others.max()), "num_objects": int(len(own))}
