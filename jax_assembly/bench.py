@@ -115,13 +115,14 @@ def _bench_assemble(config, B_thru, P, reps):
             "throughput_objects_per_s": B_thru / t, "throughput_batch": f"{B_thru} objects x {P} parts"}
 
 
-def _bench_loading(B, P, N, reps, workdir):
+def _bench_loading(B, P, N, reps, workdir, quick=False):
     """Sampling + batching time of the real loader on a small generated fracture benchmark."""
     from .data import generate_benchmark, open_dataset
 
     root = os.path.join(workdir, "bench_data")
-    generate_benchmark("fracture", root, num_shapes=14, seed=0, cuts_per_shape=1, min_parts=P, max_parts=P,
-                       val_fraction=0.15, subset="bench", progress=False)
+    cats = {"categories": ["Box", "Bowl"], "num_shapes": 2} if quick else {"num_shapes": 14}
+    generate_benchmark("fracture", root, seed=0, cuts_per_shape=1, min_parts=P, max_parts=P, workers=1 if quick else None,
+                       val_fraction=0.5 if quick else 0.15, subset="bench", progress=False, **cats)
     ds = open_dataset(root, subset="bench", split="train", num_points=N, min_parts=2, max_parts=P, seed=0)
     idx = [i % len(ds) for i in range(B)]
     ds.batch(idx, 0)
@@ -191,10 +192,14 @@ def run_benchmarks(quick=False, reps=5, workdir=None):
     res["train_2_parts"] = _bench_train(cfg(P), B, P, reps)
     res["assemble"] = _bench_assemble(cfg(sizes["assemble_P"]), sizes["thru_B"], sizes["assemble_P"], reps)
     B, P = sizes["train_8"]
-    res["loading_s_per_batch"] = _bench_loading(B, P, base.data.num_points, reps, workdir)
+    res["loading_s_per_batch"] = _bench_loading(B, P, base.data.num_points, reps, workdir, quick)
     res["loading_fraction_of_step"] = res["loading_s_per_batch"] / res["train_8_parts"]["step_s"]
     B, P = sizes["rss"]
-    res["peak_rss_gb"] = {"batch": f"{B} objects x {P} parts", "train_step": _peak_rss_gb(cfg(P), B, P)}
+    if quick:  # this process's peak (no separate process to compile again)
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    else:
+        rss = _peak_rss_gb(cfg(P), B, P)
+    res["peak_rss_gb"] = {"batch": f"{B} objects x {P} parts", "train_step": rss, "separate_process": not quick}
     for k in ("train_8_parts", "train_2_parts"):
         res[k]["fraction_of_matmul_peak"] = res[k]["step_gflops_per_s"] / res["matmul_peak_gflops_per_s"]
     return res

@@ -106,7 +106,11 @@ def eval_main(argv=None):
     bs = args.batch_size or d.eval_batch_size
     result = evaluate(params, config, eval_batches(ds, bs)(), keep_predictions=args.render > 0)
     summary = summarize(result)
-    summary["meta"] = {"checkpoint": os.path.abspath(args.workdir), "split": args.split, "rotation": rotation,
+    from .pretrained import pretrained_path
+    from .train.checkpoint import resolve_checkpoint_dir
+    step_dir = resolve_checkpoint_dir(args.workdir if os.path.exists(args.workdir) else pretrained_path(args.workdir))
+    summary["meta"] = {"checkpoint": os.path.abspath(args.workdir), "checkpoint_dir": step_dir,
+                       "split": args.split, "rotation": rotation,
                        "data": os.path.abspath(d.root), "subset": d.subset_name, "rot_head": config.model.rot_head,
                        "encoder": config.model.encoder}
     if args.equivariance:

@@ -50,6 +50,7 @@ def test_eval_prints_table_and_writes_json(run, capsys):
     doc = json.load(open(out_json))
     assert set(doc["table"]["overall"]) >= {"RMSE(R) deg", "GD rad", "RMSE(T) x1e-2", "PA %", "CD x1e-3"}
     assert doc["meta"]["split"] == "val" and doc["equivariance"]["num_objects"] > 0
+    assert os.path.basename(doc["meta"]["checkpoint_dir"]).isdigit()  # the evaluated step
     renders = os.listdir(str(base / "renders_val"))
     assert len(renders) == 1 and renders[0].endswith(".png")
 

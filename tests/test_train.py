@@ -191,3 +191,10 @@ def test_equivariance_error_of_a_model(head):
         assert e["own_max"] < 1e-4
     else:
         assert e["own_mean"] > 1e-3
+
+
+def test_best_checkpoint_is_highest_pa_then_lowest_chamfer():
+    from jax_assembly.train.checkpoint import _best_score
+    runs = {"a": {"pa": 0.0, "cd": 0.05}, "b": {"pa": 0.0, "cd": 0.03}, "c": {"pa": 0.01, "cd": 0.09}}
+    order = sorted(runs, key=lambda k: _best_score(runs[k]), reverse=True)
+    assert order == ["c", "b", "a"]

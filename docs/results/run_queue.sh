@@ -7,24 +7,43 @@ cd "$(dirname "$0")/../.."
 PY=${PY:-python}
 OUT=docs/results
 
+EVAL_FLAGS=${EVAL_FLAGS:-}
+STEPS=${STEPS:-250}  # the common step budget of every row of the main table
+
 run() {  # run NAME CONFIG STEPS [extra --set ...]
   local name=$1 config=$2 steps=$3; shift 3
   if [ -f "$OUT/$name.json" ]; then echo "== $name: done"; return; fi
   echo "== $name: start $(date -u +%FT%TZ)"
   /usr/bin/time -f "$name wall %e s, peak RSS %M KB" \
     $PY bin/train --config "$config" --workdir "runs/$name" --no-progress \
-      --set train.steps="$steps" --set train.eval_every=$((steps / 4)) --set train.ckpt_every=100 "$@" \
+      --set train.steps="$steps" --set train.eval_every=$((steps / 2)) --set train.eval_samples=128 --set train.ckpt_every=50 "$@" \
     > "runs/$name.log" 2>&1 || { echo "== $name: FAILED (see runs/$name.log)"; return; }
   tail -n 1 "runs/$name.log"
-  $PY bin/eval --workdir "runs/$name" --out "$OUT/$name.json" > "runs/$name.eval.log" 2>&1
+  $PY bin/eval --workdir "runs/$name" --out "$OUT/$name.json" $EVAL_FLAGS > "runs/$name.eval.log" 2>&1
   cp "runs/$name/metrics.jsonl" "$OUT/$name.metrics.jsonl"
   echo "== $name: end $(date -u +%FT%TZ)"
 }
 
-# main table (same step budget per benchmark for every row)
-run mating_vnhead  configs/mating.py        1000 --set model.rot_head=vn
-run mating         configs/mating.py        1000
-run mating_baseline configs/baseline.py:mating 1000
-run fracture_vnhead configs/fracture.py     1400 --set model.rot_head=vn
-run fracture       configs/fracture.py      1400
-run fracture_baseline configs/baseline.py:fracture 1400
+# main table: the same step budget for every row (2-core CPU)
+EVAL_FLAGS=--equivariance run mating          configs/mating.py               "$STEPS"
+run mating_baseline configs/baseline.py:mating      "$STEPS"
+EVAL_FLAGS=--equivariance run fracture        configs/fracture.py             "$STEPS"
+run fracture_baseline configs/baseline.py:fracture  "$STEPS"
+
+# what equivariance buys (a): trained with rotations about z only, tested under full SO(3)
+# (the run's own eval) and under z rotations (*.z.json)
+run zrot_vnhead   configs/mating.py          "$STEPS" --set data.rotation=z --set model.rot_head=vn
+run zrot_baseline configs/baseline.py:mating "$STEPS" --set data.rotation=z
+for name in zrot_vnhead zrot_baseline; do
+  [ -f "$OUT/$name.z.json" ] || $PY bin/eval --workdir "runs/$name" --rotation z --out "$OUT/$name.z.json" > "runs/$name.z.eval.log" 2>&1
+done
+
+# equivariant rotation head, a longer run made earlier with
+#   bin/train --config configs/mating.py --workdir runs/mating_vnhead --no-progress --set model.rot_head=vn \
+#     --set train.steps=1000 --set train.eval_every=250 --set train.ckpt_every=100
+# and stopped at step 700; evaluated from its best checkpoint
+[ -f "$OUT/mating_vnhead.json" ] || { $PY bin/eval --workdir runs/mating_vnhead --equivariance --out "$OUT/mating_vnhead.json" > runs/mating_vnhead.eval.log 2>&1; cp runs/mating_vnhead/metrics.jsonl "$OUT/mating_vnhead.metrics.jsonl"; }
+# equivariance error of the baseline (same checkpoint and evaluation seed, so the same metrics)
+grep -q '"equivariance"' "$OUT/mating_baseline.json" 2>/dev/null || \
+  $PY bin/eval --workdir runs/mating_baseline --equivariance --out "$OUT/mating_baseline.json" > runs/mating_baseline.eval.log 2>&1
+echo "== queue done $(date -u +%FT%TZ)"

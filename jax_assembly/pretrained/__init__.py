@@ -37,7 +37,8 @@ def reference_input(config, seed: int = 0):
     return pts.astype(np.float32), mask
 
 
-def export_checkpoint(workdir: str, name: str, command: str, results_json: str | None = None) -> str:
+def export_checkpoint(workdir: str, name: str, command: str, results_json: str | None = None,
+                      note: str = "") -> str:
     """Ship a trained run as ``jax_assembly/pretrained/<name>/``: inference parameters
     (encoder, correlation, pose head; no decoder or discriminator), the config, a README
     with the command and the evaluation table, and ``reference.npz`` (a fixed input and
@@ -48,10 +49,11 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     import numpy as np
 
     import jax_assembly as ja
-    from ..train.checkpoint import load_checkpoint, save_params
+    from ..train.checkpoint import load_checkpoint, resolve_checkpoint_dir, save_params
     from ..train.evaluate import TABLE_COLUMNS
 
     params, config = load_checkpoint(workdir)
+    step = os.path.basename(resolve_checkpoint_dir(workdir))
     keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
     dest = os.path.join(_HERE, name)
     if os.path.exists(dest):
@@ -62,9 +64,12 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     np.savez(os.path.join(dest, "reference.npz"), points=pts, mask=mask, rot=np.asarray(R), trans=np.asarray(t))
     lines = [f"# Shipped checkpoint `{name}`", "",
              f"Config `{config.name}` (rot_head={config.model.rot_head}, encoder={config.model.encoder}); "
-             f"trained for {config.train.steps} steps on the synthetic `{config.data.subset_name}` benchmark "
+             f"the checkpoint of step {step} of a {config.train.steps}-step run on the synthetic "
+             f"`{config.data.subset_name}` benchmark "
              f"({config.data.min_parts}..{config.data.max_parts} parts, {config.data.num_points} points per part).",
              "", "Training command (from the repository root):", "", "    " + command, ""]
+    if note:
+        lines += [note, ""]
     if results_json:
         res = json.load(open(results_json))
         head = "| | " + " | ".join(t for _, t, _ in TABLE_COLUMNS) + " |"

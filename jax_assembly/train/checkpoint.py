@@ -34,10 +34,15 @@ def _opt_tree(state: TrainState):
     return {"opt_gen": state.opt_gen, "opt_disc": state.opt_disc, "step": state.step, "rng": state.rng}
 
 
+def _best_score(m):
+    """Validation PA; ties (e.g. PA 0 early in training) go to the lower chamfer distance."""
+    return float(m["pa"]) - 1e-3 * float(m.get("cd", 0.0))
+
+
 def _manager(directory, max_to_keep, best=False):
     opts = ocp.CheckpointManagerOptions(
         max_to_keep=max_to_keep,
-        best_fn=(lambda m: m["pa"]) if best else None,
+        best_fn=_best_score if best else None,
         best_mode="max",
         keep_checkpoints_without_metrics=not best,
         create=True,

@@ -1,0 +1,23 @@
+"""bin/bench --quick runs and writes valid JSON (no timing assertions)."""
+import json
+import math
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_bench_quick_writes_valid_json(tmp_path):
+    out = tmp_path / "bench.json"
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "bench"), "--quick", "--out", str(out)],
+                         capture_output=True, text=True, timeout=900, cwd=str(tmp_path))
+    assert res.returncode == 0, res.stderr[-3000:]
+    doc = json.load(open(out))
+    for section in ("train_8_parts", "train_2_parts"):
+        for key in ("step_s", "step_per_part_s", "forward_s", "backward_over_forward", "compile_s", "step_gflops_per_s"):
+            assert math.isfinite(doc[section][key]) and doc[section][key] >= 0, (section, key)
+    assert doc["assemble"]["assemble_latency_s"] > 0 and doc["loading_s_per_batch"] > 0
+    assert doc["peak_rss_gb"]["train_step"] > 0 and doc["matmul_peak_gflops_per_s"] > 0
+    assert doc["machine"]["backend"] == "cpu" and doc["config"]["quick"] is True
+    assert "train step" in res.stdout and "GFLOP/s" in res.stdout
