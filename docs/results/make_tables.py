@@ -130,6 +130,7 @@ if __name__ == "__main__":
                  ("baseline, tested under SO(3)", "zrot_baseline")],
                 "Trained with rotations about z only (mating)"))
     print(equivariance([("ours, MLP head (paper), mating", "mating"), ("ours, MLP head (paper), fracture", "fracture"),
-                        ("ours, VN head, mating", "mating_vnhead"), ("baseline, mating", "mating_baseline")],
+                        ("ours, VN head, mating (trained with z rotations)", "zrot_vnhead"),
+                        ("baseline, mating (trained with z rotations)", "zrot_baseline")],
                        "Equivariance error of the trained models (displacement of assembled points, unit-size objects)"))
     curves([f[: -len(".metrics.jsonl")] for f in sorted(os.listdir(HERE)) if f.endswith(".metrics.jsonl")])

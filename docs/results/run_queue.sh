@@ -31,19 +31,10 @@ EVAL_FLAGS=--equivariance run fracture        configs/fracture.py             "$
 run fracture_baseline configs/baseline.py:fracture  "$STEPS"
 
 # what equivariance buys (a): trained with rotations about z only, tested under full SO(3)
-# (the run's own eval) and under z rotations (*.z.json)
-run zrot_vnhead   configs/mating.py          "$STEPS" --set data.rotation=z --set model.rot_head=vn
-run zrot_baseline configs/baseline.py:mating "$STEPS" --set data.rotation=z
+# (the run's own eval, with the equivariance error of (b)) and under z rotations (*.z.json)
+EVAL_FLAGS=--equivariance run zrot_vnhead   configs/mating.py          "$STEPS" --set data.rotation=z --set model.rot_head=vn
+EVAL_FLAGS=--equivariance run zrot_baseline configs/baseline.py:mating "$STEPS" --set data.rotation=z
 for name in zrot_vnhead zrot_baseline; do
   [ -f "$OUT/$name.z.json" ] || $PY bin/eval --workdir "runs/$name" --rotation z --out "$OUT/$name.z.json" > "runs/$name.z.eval.log" 2>&1
 done
-
-# equivariant rotation head, a longer run made earlier with
-#   bin/train --config configs/mating.py --workdir runs/mating_vnhead --no-progress --set model.rot_head=vn \
-#     --set train.steps=1000 --set train.eval_every=250 --set train.ckpt_every=100
-# and stopped at step 700; evaluated from its best checkpoint
-[ -f "$OUT/mating_vnhead.json" ] || { $PY bin/eval --workdir runs/mating_vnhead --equivariance --out "$OUT/mating_vnhead.json" > runs/mating_vnhead.eval.log 2>&1; cp runs/mating_vnhead/metrics.jsonl "$OUT/mating_vnhead.metrics.jsonl"; }
-# equivariance error of the baseline (same checkpoint and evaluation seed, so the same metrics)
-grep -q '"equivariance"' "$OUT/mating_baseline.json" 2>/dev/null || \
-  $PY bin/eval --workdir runs/mating_baseline --equivariance --out "$OUT/mating_baseline.json" > runs/mating_baseline.eval.log 2>&1
 echo "== queue done $(date -u +%FT%TZ)"
