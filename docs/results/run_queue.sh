@@ -37,4 +37,14 @@ EVAL_FLAGS=--equivariance run zrot_baseline configs/baseline.py:mating "$STEPS" 
 for name in zrot_vnhead zrot_baseline; do
   [ -f "$OUT/$name.z.json" ] || $PY bin/eval --workdir "runs/$name" --rotation z --out "$OUT/$name.z.json" > "runs/$name.z.eval.log" 2>&1
 done
+
+# performance figures of the README (a quiet machine: nothing else running)
+[ -f "$OUT/bench.json" ] || $PY bin/bench --out "$OUT/bench.json" > runs/bench.log 2>&1
+
+# ablations (mating; the "ours" row is the mating run above, same budget)
+if [ "${ABLATIONS:-1}" = 1 ]; then
+  run mating_no_corr configs/no_corr.py:mating "$STEPS"
+  run mating_no_te   configs/no_te.py:mating   "$STEPS"
+  run mating_no_adv  configs/no_adv.py:mating  "$STEPS"
+fi
 echo "== queue done $(date -u +%FT%TZ)"

@@ -1,0 +1,54 @@
+"""The shipped checkpoints load by name and reproduce their stored reference outputs."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jax_assembly as ja
+from jax_assembly.pretrained import available, pretrained_path, reference_input
+
+NAMES = available()
+
+
+def test_the_two_benchmark_checkpoints_are_shipped():
+    assert {"mating", "fracture"} <= set(NAMES)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_checkpoint_loads_and_matches_reference(name):
+    params, config = ja.load_checkpoint(name)
+    ref = np.load(os.path.join(os.path.dirname(pretrained_path(name)), "reference.npz"))
+    pts, mask = reference_input(config)
+    np.testing.assert_array_equal(pts, ref["points"])
+    R, t = ja.assemble(params, pts, mask, config)
+    np.testing.assert_allclose(np.asarray(R), ref["rot"], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(t), ref["trans"], atol=1e-4)
+    size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(os.path.dirname(pretrained_path(name))) for f in fs)
+    assert size <= 20 * 2**20, f"{name}: {size / 2**20:.1f} MB"
+
+
+def test_unknown_name_lists_the_shipped_ones():
+    with pytest.raises(FileNotFoundError, match="shipped: .*mating"):
+        ja.load_checkpoint("no-such-checkpoint")
+
+
+def test_default_bin_assemble_works_out_of_the_box(tmp_path):
+    # a newcomer's first call: no --checkpoint, a folder of two fragment meshes
+    import trimesh
+    frag = tmp_path / "frags"
+    frag.mkdir()
+    box = trimesh.creation.box((1.0, 0.5, 0.4))
+    a = trimesh.intersections.slice_mesh_plane(box, [1, 0, 0], [0, 0, 0], cap=True)
+    b = trimesh.intersections.slice_mesh_plane(box, [-1, 0, 0], [0, 0, 0], cap=True)
+    a.export(str(frag / "a.obj"))
+    b.apply_translation([0.3, 0.2, 0.1])
+    b.export(str(frag / "b.stl"))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, os.path.join(root, "bin", "assemble"), str(frag)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "checkpoint 'mating'" in res.stdout
+    for f in ("assembled.ply", "poses.json", "before_after.png"):
+        assert os.path.isfile(os.path.join(str(frag) + "_assembled", f))
