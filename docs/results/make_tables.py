@@ -122,6 +122,8 @@ if __name__ == "__main__":
                            ("non-equivariant baseline (DGCNN)", f"{b}_baseline")]
     print(table(main_rows("mating"), "Synthetic two-part mating (validation, full SO(3) input rotations)"))
     print(table(main_rows("fracture"), "Synthetic multi-part fracture, 2..8 pieces (validation, full SO(3))"))
+    print(table([("ours", "mating"), ("w/o Corr", "mating_no_corr"), ("w/o TE", "mating_no_te"),
+                 ("w/o Adv", "mating_no_adv")], "Ablations, synthetic two-part mating (validation, full SO(3))"))
     for b in ("mating", "fracture"):
         print(per_category(b, f"Per category, {b}, ours (MLP head)"))
     print(table([("ours (VN head), tested under z rotations", "zrot_vnhead.z"),
