@@ -118,8 +118,7 @@ if __name__ == "__main__":
     if sys.argv[1:] == ["perf"]:
         print(perf_table())
         sys.exit()
-    main_rows = lambda b: [("ours (paper: MLP rotation head)", b), ("ours, equivariant VN rotation head", f"{b}_vnhead"),
-                           ("non-equivariant baseline (DGCNN)", f"{b}_baseline")]
+    main_rows = lambda b: [("ours (paper: MLP rotation head)", b), ("non-equivariant baseline (DGCNN)", f"{b}_baseline")]
     print(table(main_rows("mating"), "Synthetic two-part mating (validation, full SO(3) input rotations)"))
     print(table(main_rows("fracture"), "Synthetic multi-part fracture, 2..8 pieces (validation, full SO(3))"))
     print(table([("ours", "mating"), ("w/o Corr", "mating_no_corr"), ("w/o TE", "mating_no_te"),

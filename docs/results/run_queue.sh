@@ -42,9 +42,7 @@ done
 [ -f "$OUT/bench.json" ] || $PY bin/bench --out "$OUT/bench.json" > runs/bench.log 2>&1
 
 # ablations (mating; the "ours" row is the mating run above, same budget)
-if [ "${ABLATIONS:-1}" = 1 ]; then
-  run mating_no_corr configs/no_corr.py:mating "$STEPS"
-  run mating_no_te   configs/no_te.py:mating   "$STEPS"
-  run mating_no_adv  configs/no_adv.py:mating  "$STEPS"
-fi
+run mating_no_corr configs/no_corr.py:mating "$STEPS"
+run mating_no_te   configs/no_te.py:mating   "$STEPS"
+run mating_no_adv  configs/no_adv.py:mating  "$STEPS"
 echo "== queue done $(date -u +%FT%TZ)"
