@@ -69,7 +69,7 @@ class DataConfig:
     num_points: int = 512            # points sampled per part
     rotation: str = "so3"            # training-time input rotations: "so3" | "z" | "none"
     eval_rotation: str = "so3"
-    max_train_samples: int = 0       # 0 = all; >0 keeps a deterministic subset
+    max_train_samples: int = 0       # 0 = all; K>0 trains on K objects (all their cuts), a fixed nested subset
     batch_size: int = 16
     eval_batch_size: int = 16
     layout: str = "auto"             # "auto" | "breaking_bad" | "nsm" | "folder"

@@ -105,6 +105,42 @@ def perf_table(path=os.path.join(HERE, "bench.json")):
     return "\n".join(out) + "\n"
 
 
+# sample efficiency: runs trained on the first K training objects of the mating split (K = 224 is all)
+SAMPLE_K = (28, 112, 224)
+
+
+def sample_name(base, k):
+    return base if k == SAMPLE_K[-1] else f"{base}_k{k}"
+
+
+def sample_efficiency(title, plot=os.path.join(HERE, "sample_efficiency.png")):
+    models = [("ours (MLP head)", "mating"), ("baseline (DGCNN)", "mating_baseline")]
+    cols = ["PA %", "GD rad", "RMSE(T) x1e-2", "CD x1e-3"]
+    out = [f"**{title}**", "", "| model | training objects | evaluated step | " + " | ".join(cols) + " |",
+           "|---" * (len(cols) + 3) + "|"]
+    series = {}
+    for label, base in models:
+        for k in SAMPLE_K:
+            res = load(sample_name(base, k))
+            if res is None:
+                continue
+            t = res["table"]["overall"]
+            series.setdefault(label, []).append((k, t))
+            out.append(f"| {label} | {k} | {evaluated_step(res)} | " + " | ".join(f"{t[c]:.2f}" for c in cols) + " |")
+    if series:
+        from matplotlib.figure import Figure
+        fig = Figure(figsize=(8, 3))
+        for ax, col in zip(fig.subplots(1, 3), ["PA %", "GD rad", "CD x1e-3"]):
+            for label, pts in series.items():
+                ax.plot([k for k, _ in pts], [t[col] for _, t in pts], "o-", label=label)
+            ax.set_xlabel("training objects")
+            ax.set_title(col)
+        fig.axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(plot, dpi=80)
+    return "\n".join(out) + "\n"
+
+
 def curves(names):
     from jax_assembly.render import plot_training_curves
     for name in names:
@@ -123,6 +159,8 @@ if __name__ == "__main__":
     print(table(main_rows("fracture"), "Synthetic multi-part fracture, 2..8 pieces (validation, full SO(3))"))
     print(table([("ours", "mating"), ("w/o Corr", "mating_no_corr"), ("w/o TE", "mating_no_te"),
                  ("w/o Adv", "mating_no_adv")], "Ablations, synthetic two-part mating (validation, full SO(3))"))
+    print(table([("ours", "fracture"), ("w/o Corr", "fracture_no_corr"), ("w/o TE", "fracture_no_te"),
+                 ("w/o Adv", "fracture_no_adv")], "Ablations, synthetic multi-part fracture (validation, full SO(3))"))
     for b in ("mating", "fracture"):
         print(per_category(b, f"Per category, {b}, ours (MLP head)"))
     print(table([("ours (VN head), tested under z rotations", "zrot_vnhead.z"),
@@ -134,4 +172,5 @@ if __name__ == "__main__":
                         ("ours, VN head, mating (trained with z rotations)", "zrot_vnhead"),
                         ("baseline, mating (trained with z rotations)", "zrot_baseline")],
                        "Equivariance error of the trained models (displacement of assembled points, unit-size objects)"))
+    print(sample_efficiency("Sample efficiency, mating: trained on the first K of the 224 training objects (all 8 cuts of each)"))
     curves([f[: -len(".metrics.jsonl")] for f in sorted(os.listdir(HERE)) if f.endswith(".metrics.jsonl")])

@@ -45,4 +45,17 @@ done
 run mating_no_corr configs/no_corr.py:mating "$STEPS"
 run mating_no_te   configs/no_te.py:mating   "$STEPS"
 run mating_no_adv  configs/no_adv.py:mating  "$STEPS"
+
+# ablations (fracture; the "ours" row is the fracture run above, same budget)
+run fracture_no_corr configs/no_corr.py:fracture "$STEPS"
+run fracture_no_te   configs/no_te.py:fracture   "$STEPS"
+run fracture_no_adv  configs/no_adv.py:fracture  "$STEPS"
+
+# what equivariance buys (c): sample efficiency on mating, ours vs baseline, trained on the
+# first K of the 224 training objects (a fixed, category-balanced, nested subset; all 8 cuts of
+# each); the K = 224 points are the main-table runs above. Same steps, same validation split.
+for k in 28 112; do
+  run "mating_k$k"          configs/mating.py          "$STEPS" --set data.max_train_samples=$k
+  run "mating_baseline_k$k" configs/baseline.py:mating "$STEPS" --set data.max_train_samples=$k
+done
 echo "== queue done $(date -u +%FT%TZ)"
