@@ -67,3 +67,22 @@ def test_bad_set_value_is_rejected_clearly(capsys):
         train_main(["--set", "train.steps=many"])
     assert e.value.code == 2
     assert "bad value for train.steps" in capsys.readouterr().err
+
+
+def test_max_train_samples_trains_on_that_many_objects(run, capsys):
+    base, _, args = run
+    from jax_assembly import presets
+    from jax_assembly.config import override
+    from jax_assembly.train.data import ensure_benchmark, open_split
+
+    d = override(presets.get("smoke"), [f"data.root={base / 'data'}"]).data
+    ensure_benchmark(d, progress=False)
+    full = open_split(d, "train")
+    two = open_split(d, "train", limit=2)
+    groups = {r.group for r in two.records}
+    assert len(groups) == 2 and len({r.group for r in full.records}) > 2
+    assert len(two) == sum(r.group in groups for r in full.records)   # every cut of the two objects
+    workdir = str(base / "limited")
+    train_main(args[:3] + [workdir] + args[4:] + ["--set", "data.max_train_samples=2", "--set", "train.steps=1",
+                                                   "--set", f"data.batch_size={len(two)}"])
+    assert f"{len(two)} training /" in capsys.readouterr().out
