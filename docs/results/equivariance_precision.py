@@ -22,9 +22,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jax_assembly import graph, vn  # noqa: E402
 from jax_assembly.geometry import random_rotation  # noqa: E402
-from jax_assembly.model import encoder as enc  # noqa: E402
+from jax_assembly.model.encoder import vn_edge_backbone  # noqa: E402
 from jax_assembly.model.core import model_config  # noqa: E402
 from jax_assembly.train import load_checkpoint  # noqa: E402
 from jax_assembly.train.data import eval_batches, open_split  # noqa: E402
@@ -36,16 +35,10 @@ def cast(tree, dtype):
         lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else jnp.asarray(a), tree)
 
 
-def knn_sets(p, pts_Nx3, cfg):
-    """The neighbour index sets of the encoder's three dynamic graphs."""
-    k, mode = cfg.k, cfg.norm
-    i1 = graph.knn(pts_Nx3, k)
-    x1 = jnp.mean(vn.block_apply(p["conv2"], enc._edge_block_apply(p["conv1"], pts_Nx3[:, :, None], i1, mode),
-                                 mode, vec_axis=enc._L), axis=1)
-    i2 = graph.knn_vectors(x1, k)
-    x2 = jnp.mean(vn.block_apply(p["conv4"], enc._edge_block_apply(p["conv3"], x1, i2, mode), mode,
-                                 vec_axis=enc._L), axis=1)
-    return [np.sort(np.asarray(i), axis=1) for i in (i1, i2, graph.knn_vectors(x2, k))]
+def knn_sets(encoder_params, pts_Nx3, cfg):
+    """The sorted neighbour indices of the encoder's three dynamic graphs."""
+    _, idxs = vn_edge_backbone(encoder_params, pts_Nx3, cfg)
+    return [np.sort(np.asarray(i), axis=1) for i in idxs]
 
 
 def main():
@@ -67,7 +60,7 @@ def main():
         batches.append((arrays, Q))
         rows += [(float(own[j]), i, j) for j in range(len(own)) if arrays["mask"][j].any()]
     rows.sort(reverse=True)
-    encoder = params["gen"][next(k for k in params["gen"] if "enc" in k)]
+    encoder32 = cast(params["gen"]["encoder"], jnp.float32)
     worst = []
     for e32, i, j in rows[: args.worst]:
         arrays, Q = batches[i]
@@ -78,9 +71,8 @@ def main():
         pts = jnp.asarray(arrays["points"][j, 0], jnp.float32)
         c = jnp.mean(pts, axis=0)
         rotated = jnp.einsum("ij,nj->ni", jnp.asarray(Q[j]), pts - c) + c
-        e32_params = cast(encoder, jnp.float32)
-        flips = [int(np.sum(a != b)) for a, b in zip(knn_sets(e32_params, pts - jnp.mean(pts, axis=0), cfg),
-                                                     knn_sets(e32_params, rotated - jnp.mean(rotated, axis=0), cfg))]
+        flips = [int(np.sum(a != b)) for a, b in zip(knn_sets(encoder32, pts - jnp.mean(pts, axis=0), cfg),
+                                                     knn_sets(encoder32, rotated - jnp.mean(rotated, axis=0), cfg))]
         worst.append({"batch": i, "index": j, "own_float32": e32, "own_float64": float(e64[0]), "knn_flips_per_graph": flips})
         print(f"batch {i:2d} object {j:2d}: float32 {e32:.2e}  float64 {float(e64[0]):.2e}  kNN flips {flips}")
     own = np.array([r[0] for r in rows])

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from .. import graph, vn
 
-__all__ = ["vn_encoder_init", "vn_encoder_apply", "dgcnn_encoder_init", "dgcnn_encoder_apply",
+__all__ = ["vn_encoder_init", "vn_encoder_apply", "vn_edge_backbone", "dgcnn_encoder_init", "dgcnn_encoder_apply",
            "encoder_init", "encoder_apply"]
 
 
@@ -55,26 +55,37 @@ def vn_encoder_init(key, cfg):
     }
 
 
+def vn_edge_backbone(params, pts_Nx3, cfg):
+    """The three dynamic-graph edge-convolution stages of :func:`vn_encoder_apply`.
+
+    Returns the per-point features ``x_Nx3x3c`` (the three stages concatenated) and the
+    neighbour indices ``[idx_Nxk] * 3`` of the three graphs (on the points, then on the
+    flattened features of stages 1 and 2).
+    """
+    k, mode = cfg.k, cfg.norm
+    x0 = pts_Nx3[:, :, None]                                             # N x 3 x 1
+    idx1 = graph.knn(pts_Nx3, k)
+    e = _edge_block_apply(params["conv1"], x0, idx1, mode)               # N x k x 3 x c
+    x1 = jnp.mean(vn.block_apply(params["conv2"], e, mode, vec_axis=_L), axis=1)  # N x 3 x c
+    idx2 = graph.knn_vectors(x1, k)
+    e = _edge_block_apply(params["conv3"], x1, idx2, mode)
+    x2 = jnp.mean(vn.block_apply(params["conv4"], e, mode, vec_axis=_L), axis=1)
+    idx3 = graph.knn_vectors(x2, k)
+    x3 = jnp.mean(_edge_block_apply(params["conv5"], x2, idx3, mode), axis=1)
+    return jnp.concatenate([x1, x2, x3], axis=-1), [idx1, idx2, idx3]
+
+
 def vn_encoder_apply(params, pts_Nx3, cfg):
     """VN-DGCNN on one centred part -> ``(F_fx3, inv_fx3)``.
 
     Three dynamic kNN graphs (on the points, then on the flattened features),
-    edge convolutions averaged over neighbours, a shared-nonlinearity layer to
-    ``feat_dim`` channels concatenated with its mean over points and mean-pooled
-    (so ``F`` has ``2 * feat_dim`` channels whose halves coincide, as in the
-    reference network), and a std-feature head for the invariant factor.
+    edge convolutions averaged over neighbours (:func:`vn_edge_backbone`), a
+    shared-nonlinearity layer to ``feat_dim`` channels concatenated with its mean over
+    points and mean-pooled (so ``F`` has ``2 * feat_dim`` channels whose halves
+    coincide, as in the reference network), and a std-feature head for the invariant factor.
     """
-    k, mode = cfg.k, cfg.norm
-    x0 = pts_Nx3[:, :, None]                                             # N x 3 x 1
-    idx = graph.knn(pts_Nx3, k)
-    e = _edge_block_apply(params["conv1"], x0, idx, mode)                # N x k x 3 x c
-    x1 = jnp.mean(vn.block_apply(params["conv2"], e, mode, vec_axis=_L), axis=1)  # N x 3 x c
-    idx = graph.knn_vectors(x1, k)
-    e = _edge_block_apply(params["conv3"], x1, idx, mode)
-    x2 = jnp.mean(vn.block_apply(params["conv4"], e, mode, vec_axis=_L), axis=1)
-    idx = graph.knn_vectors(x2, k)
-    x3 = jnp.mean(_edge_block_apply(params["conv5"], x2, idx, mode), axis=1)
-    x = jnp.concatenate([x1, x2, x3], axis=-1)                           # N x 3 x 3c
+    mode = cfg.norm
+    x, _ = vn_edge_backbone(params, pts_Nx3, cfg)                        # N x 3 x 3c
     x = vn.block_apply(params["conv6"], x, mode, vec_axis=_L)            # N x 3 x feat
     m = jnp.mean(x, axis=0).T                                            # feat x 3
     F = jnp.concatenate([m, m], axis=0)                                  # mean-pool of [x, mean(x)]
