@@ -32,3 +32,7 @@ run recipe_k32 --set model.k=32
 run recipe_n512_small --set data.num_points=512 --set model.fa_channels=32 --set model.fa_width=128
 run recipe_point10 --set loss.point=10
 run recipe_const_lr --set train.schedule=constant
+# translation embedding on (weight 0.1, the paper's), H_i compared in the assembled frame
+# (H_i R_i^T, the default) and literally in the input frames (the paper's formula)
+run recipe_te_assembled --set model.te=True --set loss.embed=0.1 --set model.te_frame=assembled
+run recipe_te_input --set model.te=True --set loss.embed=0.1 --set model.te_frame=input
