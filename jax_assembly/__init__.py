@@ -13,11 +13,12 @@ package's worker processes do not pay for importing jax.
 import importlib
 from typing import TYPE_CHECKING
 
-from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig, default_config  # noqa: F401
+from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig  # noqa: F401
+from .presets import default_config  # noqa: F401
 
 __version__ = "0.1.0"
 
-_SUBMODULES = ("data", "geometry", "graph", "losses", "metrics", "model", "presets", "render",
+_SUBMODULES = ("batch", "data", "geometry", "graph", "losses", "metrics", "model", "ops", "plots", "presets", "render",
                "testing", "train", "vn", "pretrained")
 _TOOLS = ("bench", "cli")  # command-line tools: importable, not part of the public API
 _FUNCTIONS = {
@@ -29,7 +30,8 @@ __all__ = ["Config", "DataConfig", "LossConfig", "ModelConfig", "TrainConfig", "
            *_FUNCTIONS, *_SUBMODULES]
 
 if TYPE_CHECKING:  # what the lazy loader below provides, spelled out for type checkers and IDEs
-    from . import data, geometry, graph, losses, metrics, model, presets, pretrained, render, testing, train, vn  # noqa: F401
+    from . import (batch, data, geometry, graph, losses, metrics, model, ops, plots, presets,  # noqa: F401
+                   pretrained, render, testing, train, vn)
     from ._jit import compiler_options  # noqa: F401
     from .model import assemble, forward, init_params  # noqa: F401
     from .train.checkpoint import load_checkpoint  # noqa: F401

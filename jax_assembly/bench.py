@@ -61,7 +61,7 @@ def matmul_peak(n=2048, reps=5):
 def _bench_train(config, B, P, reps):
     import jax
     from ._jit import jit
-    from .losses import generator_loss
+    from .train.objective import generator_loss
     from .train import create_state
     from .train.step import train_step
 

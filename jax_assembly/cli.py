@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import os
 import sys
@@ -23,7 +22,8 @@ def setup_runtime(cache_dir: str | None = None):
 
 def resolve_config(config_path: str | None, assignments, seed: int | None = None):
     """Config file (or the embedded default), then ``--set`` overrides, then ``--seed``."""
-    from .config import default_config, load_config_file, override
+    from .config import load_config_file, override
+    from .presets import default_config
     config = load_config_file(config_path) if config_path else default_config()
     config = override(config, assignments or [])
     if seed is not None:
@@ -112,9 +112,8 @@ def eval_main(argv=None):
     bs = args.batch_size or d.eval_batch_size
     result = evaluate(params, config, eval_batches(ds, bs, epochs=args.repeats)(), keep_predictions=args.render > 0)
     summary = summarize(result)
-    from .pretrained import pretrained_path
     from .train.checkpoint import resolve_checkpoint_dir
-    step_dir = resolve_checkpoint_dir(args.workdir if os.path.exists(args.workdir) else pretrained_path(args.workdir))
+    step_dir = resolve_checkpoint_dir(args.workdir)
     summary["meta"] = {"checkpoint": os.path.abspath(args.workdir), "checkpoint_dir": step_dir,
                        "split": args.split, "rotation": rotation,
                        "data": os.path.abspath(d.root), "subset": d.subset_name, "rot_head": config.model.rot_head,

@@ -13,11 +13,11 @@ import importlib.util
 import json
 import os
 from dataclasses import dataclass, field
-from typing import Any, Optional, Tuple
+from typing import Any, Tuple
 
 __all__ = [
     "ModelConfig", "DataConfig", "LossConfig", "TrainConfig", "Config",
-    "default_config", "override", "to_dict", "from_dict", "load_config_file", "to_json",
+    "override", "to_dict", "from_dict", "load_config_file", "to_json",
 ]
 
 
@@ -132,13 +132,6 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-
-
-def default_config() -> Config:
-    """The embedded default of ``bin/train`` (:func:`jax_assembly.presets.default`): a small
-    synthetic two-part mating run sized for a 2-core laptop."""
-    from .presets import default
-    return default()
 
 
 # ----------------------------------------------------------------------------- (de)serialisation

@@ -13,11 +13,12 @@ assembled position (input units, about the centre of the input's bounding box).
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .geometry import apply_pose
 
 __all__ = ["AssemblyInputError", "FragmentSet", "SIZE_PER_RADIUS", "fragment_radius", "assembled_size",
            "load_fragment_set", "assemble_fragments", "write_outputs"]
@@ -61,8 +62,7 @@ class FragmentSet:
 def load_fragment_set(folder) -> FragmentSet:
     """Read every mesh / point-cloud file of ``folder`` (sorted by name) and the joint
     normalisation. Raises :class:`AssemblyInputError` naming the offending file."""
-    from .data import DataError, read_fragment
-    from .data.loader import MESH_SUFFIXES, POINT_SUFFIXES
+    from .data import MESH_SUFFIXES, POINT_SUFFIXES, DataError, read_fragment
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -118,7 +118,7 @@ def assemble_fragments(params, config, fset: FragmentSet, seed: int = 0):
 
 
 def _posed(frag, R, t):
-    return frag.verts @ R.T + t
+    return apply_pose(np.asarray(R, np.float64), np.asarray(t, np.float64), frag.verts)
 
 
 def write_outputs(out_dir, fset: FragmentSet, R, t, checkpoint_name: str = "", render: bool = True):

@@ -11,12 +11,15 @@ Conventions used throughout the package:
   (scipy's intrinsic ``'ZYX'``), returned in the order ``(x, y, z)``.
 
 Every function is pure, works on arbitrary leading batch axes and can be used
-under ``jax.jit`` and ``jax.vmap``.
+under ``jax.jit`` and ``jax.vmap``. :func:`apply_pose`, :func:`invert_pose`,
+:func:`compose_poses` and :func:`masked_mean` also take plain numpy arrays and then compute
+in numpy (float64 stays float64), so the data, export and rendering code share them.
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
     "check_last_dims",
@@ -34,6 +37,7 @@ __all__ = [
     "euler_to_matrix",
     "geodesic_distance",
     "apply_pose",
+    "masked_mean",
     "invert_pose",
     "compose_poses",
     "pairwise_sq_dists",
@@ -41,6 +45,11 @@ __all__ = [
     "chamfer_distance",
     "safe_norm",
 ]
+
+
+def _xp(*arrays):
+    """numpy when every argument is a numpy array (or scalar), else jax.numpy."""
+    return np if all(isinstance(a, (np.ndarray, np.generic, float, int)) for a in arrays) else jnp
 
 
 def check_last_dims(x, dims, name="input"):
@@ -266,18 +275,39 @@ def apply_pose(R_x3x3, t_x3, pts_xNx3):
     check_last_dims(R_x3x3, (3, 3), "R")
     check_last_dims(t_x3, (3,), "t")
     check_last_dims(pts_xNx3, (3,), "points")
-    return jnp.einsum("...ij,...nj->...ni", R_x3x3, pts_xNx3) + t_x3[..., None, :]
+    xp = _xp(R_x3x3, t_x3, pts_xNx3)
+    return xp.einsum("...ij,...nj->...ni", R_x3x3, pts_xNx3) + t_x3[..., None, :]
 
 
 def invert_pose(R_x3x3, t_x3):
     """Inverse pose: ``(R^T, -R^T t)``."""
-    Rt = jnp.swapaxes(R_x3x3, -1, -2)
-    return Rt, -jnp.einsum("...ij,...j->...i", Rt, t_x3)
+    xp = _xp(R_x3x3, t_x3)
+    Rt = xp.swapaxes(R_x3x3, -1, -2)
+    return Rt, -xp.einsum("...ij,...j->...i", Rt, t_x3)
 
 
 def compose_poses(R1, t1, R2, t2):
-    """Pose ``(R1, t1) o (R2, t2)``: first apply pose 2, then pose 1."""
-    return R1 @ R2, jnp.einsum("...ij,...j->...i", R1, t2) + t1
+    """Pose ``(R1, t1) o (R2, t2)``: first apply pose 2, then pose 1 (``R1 R2``, ``R1 t2 + t1``)."""
+    xp = _xp(R1, t1, R2, t2)
+    return xp.matmul(R1, R2), xp.einsum("...ij,...j->...i", R1, t2) + t1
+
+
+def masked_mean(x, mask=None, axis=None):
+    """Mean of ``x`` over ``axis`` (``None``: all axes) counting only entries where ``mask`` is
+    True; ``mask`` broadcasts against ``x`` from the left (``[B, P]`` masks ``[B, P, ...]``).
+    An empty selection gives 0, not NaN.
+
+    Examples:
+        >>> import numpy as np
+        >>> masked_mean(np.array([[1.0, 3.0, 8.0]]), np.array([[True, True, False]]), axis=-1).tolist()
+        [2.0]
+    """
+    xp = _xp(x) if mask is None else _xp(x, mask)
+    if mask is None:
+        return xp.mean(x, axis=axis)
+    m = xp.reshape(mask, tuple(mask.shape) + (1,) * (x.ndim - mask.ndim)).astype(x.dtype)
+    m = xp.broadcast_to(m, x.shape)
+    return xp.sum(x * m, axis=axis) / xp.maximum(xp.sum(m, axis=axis), 1.0)
 
 
 def pairwise_sq_dists(a_xNx3, b_xMx3):
@@ -303,13 +333,6 @@ def nearest_sq_dists(a_xNx3, b_xMx3, mask_b_xM=None):
     return jnp.min(d, axis=-1)
 
 
-def _masked_mean(x, mask):
-    if mask is None:
-        return jnp.mean(x, axis=-1)
-    m = mask.astype(x.dtype)
-    return jnp.sum(x * m, axis=-1) / jnp.maximum(jnp.sum(m, axis=-1), 1.0)
-
-
 def chamfer_distance(a_xNx3, b_xMx3, mask_a_xN=None, mask_b_xM=None):
     """Squared chamfer distance between point sets of (possibly padded) sizes.
 
@@ -326,4 +349,4 @@ def chamfer_distance(a_xNx3, b_xMx3, mask_a_xN=None, mask_b_xM=None):
         d = jnp.where(mask_b_xM[..., None, :], d, _FAR)
     a2b = jnp.min(d, axis=-1)
     b2a = jnp.min(d, axis=-2)
-    return _masked_mean(a2b, mask_a_xN) + _masked_mean(b2a, mask_b_xM)
+    return masked_mean(a2b, mask_a_xN, axis=-1) + masked_mean(b2a, mask_b_xM, axis=-1)

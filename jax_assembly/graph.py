@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from .geometry import pairwise_sq_dists
-from .vn import matmul_last  # channel mixing with a row-major VJP
+from .ops import matmul_last  # channel mixing with a row-major VJP
 
 __all__ = [
     "knn",

@@ -1,9 +1,9 @@
-"""Training losses (paper section 4.5), all masked over valid parts.
+"""Training loss terms (paper section 4.5) as pure functions of arrays.
 
-``generator_loss`` returns the weighted sum of every enabled term and a dict of
-the unweighted terms; ``discriminator_loss`` is the discriminator's own
-objective. Terms whose weight is 0 or whose module is off in the model config
-are not computed at all.
+Every term takes predictions and targets (and the part mask) and returns a scalar; none
+runs the network. :mod:`jax_assembly.train.objective` runs the model and sums the weighted
+terms of :data:`jax_assembly.train.objective.GENERATOR_TERMS`. Masked means are over the
+valid parts of the whole batch.
 """
 from __future__ import annotations
 
@@ -11,38 +11,53 @@ import jax
 import jax.numpy as jnp
 
 from . import geometry as g
-from .config import Config
-from .model import decode, discriminate, forward
 
-__all__ = ["masked_mean", "posed_points", "subsample_valid", "best_azimuth", "generator_loss", "discriminator_loss"]
-
-
-def masked_mean(x_BxP, mask_BxP):
-    """Mean of ``x`` over all valid parts of the batch."""
-    m = mask_BxP.astype(x_BxP.dtype)
-    return jnp.sum(x_BxP * m) / jnp.maximum(jnp.sum(m), 1.0)
+__all__ = ["rotation_loss", "translation_loss", "point_loss", "reconstruction_loss", "embedding_loss",
+           "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth"]
 
 
-def posed_points(R_BxPx3x3, t_BxPx3, pts_BxPxNx3):
-    """``R @ x + t`` for every point of every part."""
-    return jnp.einsum("bpij,bpnj->bpni", R_BxPx3x3, pts_BxPxNx3) + t_BxPx3[:, :, None, :]
+def rotation_loss(R_BxPx3x3, R_gt, mask_BxP):
+    """Mean geodesic distance (radians) between predicted and ground-truth rotations."""
+    return g.masked_mean(g.geodesic_distance(R_BxPx3x3, R_gt, eps=1e-6), mask_BxP)
 
 
-def subsample_valid(key, mask_BxP, n_points, k):
-    """Indices ``[B, k]`` of ``k`` distinct points drawn uniformly among the valid
-    parts' points of each object (flattened ``P * N``), and their validity ``[B, k]``
-    (False only when an object has fewer than ``k`` valid points)."""
-    B, P = mask_BxP.shape
-    valid = jnp.repeat(mask_BxP, n_points, axis=1)                      # B x (P*N)
-    gumbel = jax.random.gumbel(key, valid.shape)
-    vals, idx = jax.lax.top_k(jnp.where(valid, gumbel, -jnp.inf), k)
-    return idx, jnp.isfinite(vals)
+def translation_loss(t_BxPx3, t_gt, mask_BxP):
+    """Mean squared L2 distance between predicted and ground-truth translations."""
+    return g.masked_mean(jnp.sum((t_BxPx3 - t_gt) ** 2, axis=-1), mask_BxP)
 
 
-def _take_points(pts_BxPxNx3, idx_Bxk):
-    B = pts_BxPxNx3.shape[0]
-    flat = pts_BxPxNx3.reshape(B, -1, 3)
-    return jnp.take_along_axis(flat, idx_Bxk[..., None], axis=1)
+def point_loss(pred_BxPxNx3, gt_BxPxNx3, mask_BxP):
+    """Mean per-part chamfer distance between the parts posed with the predicted and the
+    ground-truth poses."""
+    return g.masked_mean(g.chamfer_distance(pred_BxPxNx3, gt_BxPxNx3), mask_BxP)
+
+
+def reconstruction_loss(recon_BxPxMx3, gt_BxPxNx3, mask_BxP):
+    """Mean chamfer distance between each part's canonical reconstruction and the part in its
+    assembled pose."""
+    return g.masked_mean(g.chamfer_distance(recon_BxPxMx3, gt_BxPxNx3), mask_BxP)
+
+
+def embedding_loss(H_BxPxfx3, F_whole_Bxfx3, mask_BxP, R_BxPx3x3=None):
+    """Translation embedding: ``mean (sum_i H_i - F_whole)^2`` over the valid parts.
+
+    With ``R`` (the predicted rotations) each ``H_i`` is first brought into the assembled
+    frame (its rows ``v -> R_i v``, i.e. ``H_i R_i^T``); without, the ``H_i`` are summed in
+    their own input frames, as the paper writes the loss.
+    """
+    H = H_BxPxfx3 if R_BxPx3x3 is None else jnp.einsum("bpfj,bpij->bpfi", H_BxPxfx3, R_BxPx3x3)
+    sum_H = jnp.sum(H * mask_BxP[:, :, None, None], axis=1)
+    return jnp.mean((sum_H - F_whole_Bxfx3) ** 2)
+
+
+def generator_adversarial_loss(score_fake_B):
+    """``L_G = E|M(P') - 1|``: the generator wants its assemblies scored as real."""
+    return jnp.mean(jnp.abs(score_fake_B - 1.0))
+
+
+def discriminator_adversarial_loss(score_fake_B, score_real_B):
+    """``L_D = E|M(P')| + E|M(P) - 1|``."""
+    return jnp.mean(jnp.abs(score_fake_B)) + jnp.mean(jnp.abs(score_real_B - 1.0))
 
 
 def best_azimuth(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, free_B):
@@ -62,66 +77,4 @@ def best_azimuth(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, free_B):
     c, s = jnp.cos(phi), jnp.sin(phi)
     z, o = jnp.zeros_like(c), jnp.ones_like(c)
     Rz = jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
-    return jnp.einsum("bij,bpjk->bpik", Rz, R_BxPx3x3), jnp.einsum("bij,bpj->bpi", Rz, t_BxPx3)
-
-
-def generator_loss(params, batch, key, config: Config):
-    """Weighted generator objective.
-
-    ``params`` is the full ``{"gen", "disc"}`` tree (gradients are taken w.r.t.
-    ``gen`` only by the caller); ``batch`` has ``points``, ``mask``, ``rot``, ``trans``.
-    Returns ``(total, (terms, aux))`` where ``terms`` maps term names to unweighted
-    scalars and ``aux`` holds the predictions and the subsampled assembled
-    shapes the discriminator step reuses.
-    """
-    mcfg, w = config.model, config.loss
-    pts, mask = batch["points"], batch["mask"].astype(bool)
-    gt_pts = posed_points(batch["rot"], batch["trans"], pts)
-    n = pts.shape[2]
-    k_te, k_adv = jax.random.split(key)
-    whole = None
-    if mcfg.te and w.embed:
-        # the GT-assembled whole shape, subsampled to the part point count
-        idx, _ = subsample_valid(k_te, mask, n, n)
-        whole = _take_points(gt_pts, idx)
-    out = forward(params, pts, mask, mcfg, whole_BxNx3=whole)
-    R, t = out["rot"], out["trans"]
-    if "azimuth_free" in batch:
-        R, t = best_azimuth(R, t, batch["rot"], batch["trans"], mask, batch["azimuth_free"])
-    pred_pts = posed_points(R, t, pts)
-    terms, weights = {}, {}
-
-    def add(name, weight, fn):
-        if weight:
-            terms[name] = fn()
-            weights[name] = weight
-
-    add("rot", w.rot, lambda: masked_mean(g.geodesic_distance(R, batch["rot"], eps=1e-6), mask))
-    add("trans", w.trans, lambda: masked_mean(jnp.sum((t - batch["trans"]) ** 2, -1), mask))
-    add("point", w.point, lambda: masked_mean(g.chamfer_distance(pred_pts, gt_pts), mask))
-    if mcfg.recon:
-        add("recon", w.recon, lambda: masked_mean(g.chamfer_distance(decode(params, out["inv"], mcfg), gt_pts), mask))
-    if whole is not None:
-        def embed():
-            H = out["H"]
-            if mcfg.te_frame == "assembled":  # each H_i into the assembled frame: rows v -> R_i v
-                H = jnp.einsum("bpfj,bpij->bpfi", H, R)
-            sum_H = jnp.sum(H * mask[:, :, None, None], axis=1)
-            return jnp.mean((sum_H - out["F_whole"]) ** 2)
-        add("embed", w.embed, embed)
-    aux = {"rot": R, "trans": t}
-    if mcfg.adv:
-        idx, valid = subsample_valid(k_adv, mask, n, min(mcfg.disc_points, pts.shape[1] * n))
-        fake, real = _take_points(pred_pts, idx), _take_points(gt_pts, idx)
-        aux.update(fake=fake, real=real, valid=valid)
-        add("adv", w.adv, lambda: jnp.mean(jnp.abs(discriminate(params["disc"], fake, valid, mcfg) - 1.0)))
-    total = sum(weights[k] * terms[k] for k in terms)
-    return total, (terms, aux)
-
-
-def discriminator_loss(disc_params, fake_BxMx3, real_BxMx3, valid_BxM, config: Config):
-    """``L_D = E|M(P')| + E|M(P) - 1|`` on (stop-gradient) assembled shapes."""
-    mcfg = config.model
-    s_fake = discriminate(disc_params, jax.lax.stop_gradient(fake_BxMx3), valid_BxM, mcfg)
-    s_real = discriminate(disc_params, real_BxMx3, valid_BxM, mcfg)
-    return jnp.mean(jnp.abs(s_fake)) + jnp.mean(jnp.abs(s_real - 1.0))
+    return g.compose_poses(Rz[:, None], jnp.zeros_like(t_BxPx3), R_BxPx3x3, t_BxPx3)

@@ -40,11 +40,6 @@ METRIC_NAMES = ("rmse_r", "mae_r", "gd", "rmse_t", "mae_t", "pa", "cd", "pa_anch
 _FAR = 1e4
 
 
-def _mean_valid(x_BxP, mask_BxP):
-    m = mask_BxP.astype(x_BxP.dtype)
-    return jnp.sum(x_BxP * m, axis=-1) / jnp.maximum(jnp.sum(m, axis=-1), 1.0)
-
-
 def euler_deg_diff(R_pred, R_gt):
     """Per-angle absolute Euler differences in degrees, wrapped to [0, 180]: ``[..., 3]``."""
     a = jnp.degrees(g.matrix_to_euler(R_pred))
@@ -64,8 +59,8 @@ def _nearest_chunked(a_Mx3, b_Kx3, chunk=1024):
     return out.reshape(-1)[:m]
 
 
-def _posed(R, t, pts):
-    return jnp.einsum("bpij,bpnj->bpni", R, pts) + t[:, :, None, :]
+def _per_object(x_BxP, mask_BxP):
+    return g.masked_mean(x_BxP, mask_BxP, axis=-1)
 
 
 def anchor_index(points_BxPxNx3, mask_BxP):
@@ -83,7 +78,7 @@ def anchored_poses(rot_pred, trans_pred, rot_gt, trans_gt, anchor_B):
     take = lambda x: jnp.take_along_axis(x, anchor_B.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)[:, 0]
     Rc = take(rot_gt) @ jnp.swapaxes(take(rot_pred), -1, -2)                        # B x 3 x 3
     tc = take(trans_gt) - jnp.einsum("bij,bj->bi", Rc, take(trans_pred))
-    return jnp.einsum("bij,bpjk->bpik", Rc, rot_pred), jnp.einsum("bij,bpj->bpi", Rc, trans_pred) + tc[:, None]
+    return g.compose_poses(Rc[:, None], tc[:, None], rot_pred, trans_pred)
 
 
 def object_metrics(points_BxPxNx3, mask_BxP, rot_pred, trans_pred, rot_gt, trans_gt, pa_threshold=PA_THRESHOLD):
@@ -96,8 +91,8 @@ def object_metrics(points_BxPxNx3, mask_BxP, rot_pred, trans_pred, rot_gt, trans
     dt = trans_pred - trans_gt
     rmse_t = jnp.sqrt(jnp.mean(dt**2, axis=-1))
     mae_t = jnp.mean(jnp.abs(dt), axis=-1)
-    pred = _posed(rot_pred, trans_pred, points_BxPxNx3)                 # B x P x N x 3
-    gt = _posed(rot_gt, trans_gt, points_BxPxNx3)
+    pred = g.apply_pose(rot_pred, trans_pred, points_BxPxNx3)                 # B x P x N x 3
+    gt = g.apply_pose(rot_gt, trans_gt, points_BxPxNx3)
     part_cd = g.chamfer_distance(pred, gt)                              # B x P
     correct = (part_cd < pa_threshold).astype(jnp.float32)
     # shape chamfer: padded parts pushed far away so they never match
@@ -112,14 +107,14 @@ def object_metrics(points_BxPxNx3, mask_BxP, rot_pred, trans_pred, rot_gt, trans
     shape_cd = jnp.mean(jax.lax.map(both, (pw, gw)).reshape(B, P, N), axis=-1)
     per_part = {"rmse_r": rmse_r, "mae_r": mae_r, "gd": gd, "rmse_t": rmse_t, "mae_t": mae_t,
                 "pa": correct, "cd": shape_cd}
-    out = {k: _mean_valid(v, mask) for k, v in per_part.items()}
+    out = {k: _per_object(v, mask) for k, v in per_part.items()}
     # anchored: the largest part at its GT pose, the other valid parts scored
     anchor = anchor_index(points_BxPxNx3, mask)
     Ra, ta = anchored_poses(rot_pred, trans_pred, rot_gt, trans_gt, anchor)
     others = mask & (jnp.arange(P)[None, :] != anchor[:, None])
-    part_cd_a = g.chamfer_distance(_posed(Ra, ta, points_BxPxNx3), gt)
+    part_cd_a = g.chamfer_distance(g.apply_pose(Ra, ta, points_BxPxNx3), gt)
     anchored = {"pa_anchored": (part_cd_a < pa_threshold).astype(jnp.float32),
                 "gd_anchored": g.geodesic_distance(Ra, rot_gt),
                 "rmse_t_anchored": jnp.sqrt(jnp.mean((ta - trans_gt) ** 2, axis=-1))}
-    out.update({k: _mean_valid(v, others) for k, v in anchored.items()})
+    out.update({k: _per_object(v, others) for k, v in anchored.items()})
     return out

@@ -11,7 +11,7 @@ import dataclasses
 
 from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
 
-__all__ = ["NAMES", "ABLATIONS", "RECIPE_MODEL", "PAPER_MODEL", "default", "mating", "fracture", "fracture20",
+__all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "PAPER_MODEL", "default", "mating", "fracture", "fracture20",
            "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "get"]
 
 ABLATIONS = ("no_corr", "no_te", "no_adv", "baseline")
@@ -87,6 +87,12 @@ def default() -> Config:
         _replace(c, data=dict(num_shapes=56, cuts_per_shape=4, subset="mating_small", num_points=256, batch_size=8),
                  train=dict(steps=600, eval_every=200, ckpt_every=200, warmup_steps=50)),
         name="default")
+
+
+def default_config() -> Config:
+    """The embedded default of ``bin/train`` (:func:`default`): a small synthetic two-part
+    mating run sized for a 2-core laptop."""
+    return default()
 
 
 def smoke() -> Config:

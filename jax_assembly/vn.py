@@ -40,7 +40,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from .geometry import check_last_dims
+from .geometry import masked_mean
+from .ops import matmul_last
 
 __all__ = [
     "EPS",
@@ -50,7 +51,7 @@ __all__ = [
     "block_init", "block_apply",
     "mean_pool", "max_pool_init", "max_pool_apply", "attention_pool_init", "attention_pool_apply",
     "std_feature_init", "std_feature_apply",
-    "invariant_norms", "matmul_last",
+    "invariant_norms",
 ]
 
 EPS = 1e-6
@@ -78,36 +79,6 @@ def _check_vn(x, c=None, name="vector feature", vec_axis=-1):
         raise ValueError(f"{name} must have shape {want}, got {shape}")
     if c is not None and shape[chan] != c:
         raise ValueError(f"{name} has {shape[chan]} vector channels, layer expects {c}")
-
-
-@jax.custom_vjp
-def matmul_last(x, w):
-    """``x @ w.T`` over the last axis of ``x`` (any leading axes), with a hand-written VJP.
-
-    XLA's autodiff of a dot with several leading axes contracts the weight
-    gradient over all of them and, on CPU, materialises the incoming gradient
-    transposed (strided writes of the biggest tensors in the network). Here both
-    gradients are plain 2-D matmuls on row-major data, and an optimisation
-    barrier keeps the incoming gradient row-major (measured: 2x faster
-    backward of a VN edge block).
-    """
-    return x @ w.T
-
-
-def _matmul_last_fwd(x, w):
-    return x @ w.T, (x, w)
-
-
-def _matmul_last_bwd(res, dy):
-    x, w = res
-    dy = jax.lax.optimization_barrier(dy)
-    dy2 = dy.reshape(-1, dy.shape[-1])
-    dx = (dy2 @ w).reshape(x.shape)
-    dw = dy2.T @ x.reshape(-1, x.shape[-1])
-    return dx, dw
-
-
-matmul_last.defvjp(_matmul_last_fwd, _matmul_last_bwd)
 
 
 def _mix(w, x, vec_axis):
@@ -270,11 +241,7 @@ def mean_pool(x_xNxCx3, axis=-3, mask=None):
 
     ``mask`` (boolean, shape of ``x`` up to and including ``axis``) excludes padded entries.
     """
-    if mask is None:
-        return jnp.mean(x_xNxCx3, axis=axis)
-    axis = axis % x_xNxCx3.ndim
-    m = mask.reshape(mask.shape + (1,) * (x_xNxCx3.ndim - mask.ndim)).astype(x_xNxCx3.dtype)
-    return jnp.sum(x_xNxCx3 * m, axis=axis) / jnp.maximum(jnp.sum(m, axis=axis), 1.0)
+    return masked_mean(x_xNxCx3, mask, axis=axis)
 
 
 def max_pool_init(key, c):

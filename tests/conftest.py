@@ -1,10 +1,7 @@
-import dataclasses
-
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
-from jax_assembly.config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
+from jax_assembly.config import Config, DataConfig, ModelConfig, TrainConfig
 
 TINY_MODEL = ModelConfig(k=6, edge_channels=4, feat_dim=8, regressor_widths=(32, 16), head_hidden=16,
                          vn_head_channels=(8, 4), recon_points=16, recon_widths=(16,), disc_widths=(8, 16),

@@ -1,5 +1,4 @@
 """bin/assemble on a tiny generated fragment folder: outputs, pose consistency, units, errors."""
-import dataclasses
 import json
 import os
 

@@ -4,7 +4,8 @@ import jax
 import pytest
 
 from jax_assembly import presets
-from jax_assembly.config import (Config, default_config, from_dict, load_config_file, override, to_dict)
+from jax_assembly.config import (Config, from_dict, load_config_file, override, to_dict)
+from jax_assembly.presets import default_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from jax_assembly.data import loader as L
+import jax_assembly.data as L
+from jax_assembly.data import fragment_files
 from jax_assembly.data.meshutil import write_obj
 
 
@@ -90,7 +91,7 @@ def test_gt_pose_reassembles_parts_onto_the_cube(bb):
 def test_sampling_is_area_weighted():
     # a 1 x 1 x 0.01 slab: the two big faces hold ~99.6 % of the area
     mesh = trimesh.creation.box(extents=(1.0, 1.0, 0.01))
-    surf = L._Surface(L.Fragment("slab", np.asarray(mesh.vertices), np.asarray(mesh.faces)))
+    surf = fragment_files._Surface(L.Fragment("slab", np.asarray(mesh.vertices), np.asarray(mesh.faces)))
     pts = surf.sample(20000, np.random.default_rng(0))
     frac_big = np.mean(np.isclose(np.abs(pts[:, 2]), 0.005, atol=1e-9))
     assert abs(frac_big - 2.0 / 2.04) < 0.005
@@ -383,9 +384,9 @@ def test_meshes_are_read_once_and_batches_sample_from_the_cache(bb, monkeypatch)
     """Sampling a batch is pure numpy on cached surfaces: the second pass over the same
     objects reads no file (speed itself is measured by bin/bench, not asserted here)."""
     calls = []
-    real = L.read_fragment
-    monkeypatch.setattr(L, "read_fragment", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
-    L._SURFACE_CACHE.clear()
+    real = fragment_files.read_fragment
+    monkeypatch.setattr(fragment_files, "read_fragment", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    fragment_files._SURFACE_CACHE.clear()
     ds = L.load_breaking_bad(bb, "everyday", "train", num_points=512, max_parts=8)
     first = ds.batch(range(5))
     n_files = len(calls)

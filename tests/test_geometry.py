@@ -175,3 +175,25 @@ def test_jit_and_vmap():
     np.testing.assert_allclose(np.asarray(f(R)), np.asarray(g.matrix_to_euler(R)), atol=1e-6)
     c = jax.jit(jax.vmap(g.chamfer_distance))(np.ones((2, 5, 3), np.float32), np.zeros((2, 4, 3), np.float32))
     np.testing.assert_allclose(np.asarray(c), 6.0, atol=1e-6)
+
+
+def test_pose_helpers_and_masked_mean_accept_numpy_and_keep_float64():
+    rng = np.random.default_rng(3)
+    R = Rotation.random(2, random_state=4).as_matrix()
+    t, pts = rng.normal(size=(2, 3)), rng.normal(size=(2, 5, 3))
+    out = g.apply_pose(R, t, pts)
+    assert isinstance(out, np.ndarray) and out.dtype == np.float64
+    np.testing.assert_allclose(out, np.einsum("pij,pnj->pni", R, pts) + t[:, None], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(g.apply_pose(jnp.asarray(R), jnp.asarray(t), jnp.asarray(pts))), out,
+                               atol=1e-5)
+    Ri, ti = g.invert_pose(R, t)
+    np.testing.assert_allclose(g.apply_pose(Ri, ti, out), pts, atol=1e-12)
+    Rc, tc = g.compose_poses(Ri, ti, R, t)
+    np.testing.assert_allclose(Rc, np.broadcast_to(np.eye(3), Rc.shape), atol=1e-12)
+    np.testing.assert_allclose(tc, 0.0, atol=1e-12)
+    x, mask = rng.normal(size=(2, 3, 4)), np.array([[True, False, True], [False, False, False]])
+    want = np.array([x[0, [0, 2]].mean(), 0.0])
+    np.testing.assert_allclose(g.masked_mean(x, mask, axis=(1, 2)), want, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(g.masked_mean(jnp.asarray(x), jnp.asarray(mask), axis=(1, 2))), want,
+                               atol=1e-6)
+    assert float(g.masked_mean(x, mask)) == pytest.approx(x[0, [0, 2]].mean())

@@ -8,7 +8,7 @@ import pytest
 
 import jax_assembly as ja
 from jax_assembly import geometry as g
-from jax_assembly import graph, vn
+from jax_assembly import graph, presets, vn
 from jax_assembly.config import ModelConfig
 from jax_assembly.model import correlate, dense_G, encoder as E, forward
 
@@ -262,6 +262,23 @@ def test_default_parameter_count():
     assert 2.9e6 < n < 3.3e6
 
 
+def test_recipe_parameter_count_by_hand():
+    # the CPU recipe's inference network, counted layer by layer from its definition
+    c, w, f = 64, 256, 128                                   # fa_channels, fa_width, 2 * feat_dim
+    pooled = 2 * w + 1                                       # max + mean pooled features + log scale
+    edge = lambda i, o: i * o + (i * o + o) + 2 * o          # neighbour map, centre map + bias, LayerNorm
+    encoder = edge(3, c) + edge(c, c) + ((3 + 2 * c) * w + 2 * w) + 2 * (pooled * 3 * f + 3 * f) + (pooled + 1)
+    g_proj = 3 * f + f
+    vn_block = lambda i, o: 2 * i * o + 2 * o                # linear, direction map, norm gamma/beta
+    head = vn_block(f, 64) + vn_block(64, 32) + 3 * 32 + 32  # two blocks, 3 rotation vectors, u
+    p = ja.init_params(jax.random.PRNGKey(0), presets.RECIPE_MODEL)
+    assert set(p["gen"]) == {"encoder", "g_proj", "head"} and p["disc"] == {}
+    assert ja.model.count_params(p["gen"]["encoder"]) == encoder == 438274
+    assert ja.model.count_params(p["gen"]["g_proj"]) == g_proj
+    assert ja.model.count_params(p["gen"]["head"]) == head
+    assert ja.model.count_params(p) == 459586
+
+
 def test_unknown_compiler_option_is_dropped(monkeypatch):
     from jax_assembly import _jit
     monkeypatch.setattr(_jit, "_CPU_OPTIONS", {"xla_cpu_no_such_option_for_this_test": "1"})
@@ -361,7 +378,7 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     gradients were NaN (SVD of a zero matrix) and the recipe's first fracture step aborted.
     The network now sees a placeholder part there, and the valid parts' outputs are as
     before."""
-    from jax_assembly import losses
+    from jax_assembly.train import objective
     cfg = ja.Config(model=dataclasses.replace(TINY, encoder=encoder, fa_channels=8, fa_width=16, rot_head="vn_svd",
                                               head_trans="vector", recon=False, adv=False, te=False))
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
@@ -370,7 +387,7 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     pts = jnp.where(mask[..., None, None], pts, 0.0)  # padded slots are zeros, as the loader pads
     batch = {"points": pts, "mask": mask, "rot": jnp.broadcast_to(_rot(60), (2, 3, 3, 3)),
              "trans": jnp.zeros((2, 3, 3))}
-    grads = jax.grad(lambda p: losses.generator_loss(p, batch, jax.random.PRNGKey(1), cfg)[0])(params)
+    grads = jax.grad(lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg)[0])(params)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
     # the valid parts do not see what fills the padded slots
     out = forward(params, pts, mask, cfg)

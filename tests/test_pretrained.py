@@ -52,3 +52,24 @@ def test_default_bin_assemble_works_out_of_the_box(tmp_path):
     assert "checkpoint 'mating'" in res.stdout
     for f in ("assembled.ply", "poses.json", "before_after.png"):
         assert os.path.isfile(os.path.join(str(frag) + "_assembled", f))
+
+
+def test_checkpoint_dirs_resolve_from_shipped_names():
+    from jax_assembly.train.checkpoint import resolve_checkpoint_dir
+    assert resolve_checkpoint_dir("mating") == os.path.abspath(pretrained_path("mating"))
+    with pytest.raises(FileNotFoundError, match="shipped: "):
+        resolve_checkpoint_dir("no-such-checkpoint")
+
+
+def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
+    from jax_assembly.train.export import export_checkpoint
+    dest = export_checkpoint("mating", "copy", "bin/train --config configs/mating.py", root=str(tmp_path),
+                             note="a copy")
+    assert dest == os.path.join(str(tmp_path), "copy")
+    assert "bin/train --config configs/mating.py" in open(os.path.join(dest, "README.md")).read()
+    params, config = ja.load_checkpoint(os.path.join(dest, "checkpoint"))
+    assert set(params["gen"]) == {"encoder", "g_proj", "head"}
+    new, old = (np.load(os.path.join(d, "reference.npz")) for d in (dest, os.path.dirname(pretrained_path("mating"))))
+    np.testing.assert_array_equal(new["points"], old["points"])
+    np.testing.assert_allclose(new["rot"], old["rot"], atol=1e-5)
+    np.testing.assert_allclose(new["trans"], old["trans"], atol=1e-5)

@@ -3,8 +3,6 @@ sees with fresh surface samples and fresh SO(3) rotations at every step."""
 import dataclasses
 import math
 
-import numpy as np
-import pytest
 
 from jax_assembly import presets
 from jax_assembly.train import evaluate, summarize, train

@@ -10,7 +10,7 @@ import trimesh
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from jax_assembly import render
+from jax_assembly import plots, render
 
 
 def _png(path):
@@ -238,36 +238,36 @@ def _write_metrics(path, rng):
 def test_plot_training_curves(tmp_path):
     path = tmp_path / "metrics.jsonl"
     _write_metrics(path, np.random.default_rng(0))
-    out = render.plot_training_curves(path, tmp_path / "curves.png")
+    out = plots.plot_training_curves(path, tmp_path / "curves.png")
     img = _png(out)
     # default keys loss, loss/rot, lr, pa, cd (not step/time): 3 x 2 grid of 4x3 inch subplots
     assert img.shape == (600, 1200, 3) and img.var() > 0
     assert _colour_count(img, render.part_colors(2)[1], smin=0.9) > 20  # val series (C1 = tab10 orange)
-    out = render.plot_training_curves(path, tmp_path / "two.png", keys=["loss", "pa"])
+    out = plots.plot_training_curves(path, tmp_path / "two.png", keys=["loss", "pa"])
     assert _png(out).shape == (300, 800, 3)
     with pytest.raises(ValueError, match=r"metrics\.jsonl.*'nope'"):
-        render.plot_training_curves(path, tmp_path / "x.png", keys=["nope"])
+        plots.plot_training_curves(path, tmp_path / "x.png", keys=["nope"])
 
 
 def test_plot_training_curves_bad_files(tmp_path):
     empty = tmp_path / "empty.jsonl"
     empty.write_text("")
     with pytest.raises(ValueError, match="empty.jsonl"):
-        render.plot_training_curves(empty, tmp_path / "x.png")
+        plots.plot_training_curves(empty, tmp_path / "x.png")
     blank = tmp_path / "blank.jsonl"
     blank.write_text("\n  \n")
     with pytest.raises(ValueError, match="blank.jsonl"):
-        render.plot_training_curves(blank, tmp_path / "x.png")
+        plots.plot_training_curves(blank, tmp_path / "x.png")
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"step": 1, "loss": 1.0}\n{"step": 2, "loss": \n')
     with pytest.raises(ValueError, match="bad.jsonl:2"):
-        render.plot_training_curves(bad, tmp_path / "x.png")
+        plots.plot_training_curves(bad, tmp_path / "x.png")
     nostep = tmp_path / "nostep.jsonl"
     nostep.write_text('{"loss": 1.0}\n')
     with pytest.raises(ValueError, match="nostep.jsonl:1"):
-        render.plot_training_curves(nostep, tmp_path / "x.png")
+        plots.plot_training_curves(nostep, tmp_path / "x.png")
     only_time = tmp_path / "time.jsonl"
     only_time.write_text('{"step": 1, "time": 1.0}\n')
     with pytest.raises(ValueError, match="time.jsonl"):
-        render.plot_training_curves(only_time, tmp_path / "x.png")
+        plots.plot_training_curves(only_time, tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()

@@ -12,9 +12,10 @@ import pytest
 
 import jax_assembly as ja
 from jax_assembly import losses
+from jax_assembly.train import objective
 from jax_assembly.train import (ArrayBatchSource, NonFiniteLossError, create_state, disc_step, gen_step,
                                 load_checkpoint, train)
-from jax_assembly.train.step import BATCH_KEYS
+from jax_assembly.batch import BATCH_KEYS
 from conftest import bar_samples, tiny_config
 
 
@@ -57,13 +58,13 @@ def test_loss_terms_follow_switches_and_weights(data):
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, te=False, adv=False),
                               loss=dataclasses.replace(cfg.loss, rot=0.7, trans=3.0, point=0.2, recon=0.0))
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    total, (terms, _) = losses.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg)
+    total, (terms, _) = objective.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg)
     assert set(terms) == {"rot", "trans", "point"}
     expect = 0.7 * terms["rot"] + 3.0 * terms["trans"] + 0.2 * terms["point"]
     np.testing.assert_allclose(float(total), float(expect), rtol=1e-6)
     # the same parameters with other weights: the same terms, another total
     cfg2 = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, rot=1.0, trans=1.0, point=1.0))
-    total2, (terms2, _) = losses.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg2)
+    total2, (terms2, _) = objective.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg2)
     np.testing.assert_allclose(float(total2), float(sum(terms2.values())), rtol=1e-6)
     assert abs(float(total2) - float(total)) > 1e-3
 
@@ -79,7 +80,7 @@ def test_loss_terms_against_independent_references(data):
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     b = _batch(data)
     assert not bool(np.asarray(b["mask"]).all())  # the fixture has padded parts
-    _, (terms, aux) = losses.generator_loss(params, b, jax.random.PRNGKey(1), cfg)
+    _, (terms, aux) = objective.generator_loss(params, b, jax.random.PRNGKey(1), cfg)
     R, t = np.asarray(aux["rot"], np.float64), np.asarray(aux["trans"], np.float64)
     pts, mask = np.asarray(b["points"], np.float64), np.asarray(b["mask"])
     Rg, tg = np.asarray(b["rot"], np.float64), np.asarray(b["trans"], np.float64)
@@ -104,7 +105,7 @@ def test_generator_loss_ignores_padding_and_part_order(data):
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     b = {k: np.asarray(v) for k, v in _batch(data).items()}
     key = jax.random.PRNGKey(1)
-    _, (ref, _) = losses.generator_loss(params, b, key, cfg)
+    _, (ref, _) = objective.generator_loss(params, b, key, cfg)
     B, P, N, _ = b["points"].shape
     pad = {"points": np.concatenate([b["points"], np.random.default_rng(0).normal(size=(B, 2, N, 3))], 1),
            "mask": np.concatenate([b["mask"], np.zeros((B, 2), bool)], 1),
@@ -114,7 +115,7 @@ def test_generator_loss_ignores_padding_and_part_order(data):
     permuted = {k: v[:, perm] for k, v in b.items()}
     for other in (pad, permuted):
         other = {k: jnp.asarray(v, jnp.float32 if k != "mask" else bool) for k, v in other.items()}
-        _, (terms, _) = losses.generator_loss(params, other, key, cfg)
+        _, (terms, _) = objective.generator_loss(params, other, key, cfg)
         for k in ref:
             np.testing.assert_allclose(float(terms[k]), float(ref[k]), rtol=2e-5, atol=1e-7, err_msg=k)
 
@@ -143,7 +144,7 @@ def test_learning_rate_schedule_and_clipping_match_their_definitions():
 
 def test_subsample_valid_draws_distinct_valid_points():
     mask = jnp.array([[True, False, True], [False, True, False]])
-    idx, valid = losses.subsample_valid(jax.random.PRNGKey(0), mask, 4, 6)
+    idx, valid = objective.subsample_valid(jax.random.PRNGKey(0), mask, 4, 6)
     idx, valid = np.asarray(idx), np.asarray(valid)
     part = idx // 4
     assert np.asarray(mask)[0][part[0]].all() and len(set(idx[0])) == 6
@@ -154,11 +155,11 @@ def test_subsample_valid_draws_distinct_valid_points():
 def test_adversarial_losses_match_definitions(data):
     cfg = tiny_config()
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    total, (terms, aux) = losses.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg)
+    total, (terms, aux) = objective.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg)
     s_fake = ja.model.discriminate(params["disc"], aux["fake"], aux["valid"], cfg.model)
     s_real = ja.model.discriminate(params["disc"], aux["real"], aux["valid"], cfg.model)
     np.testing.assert_allclose(float(terms["adv"]), float(jnp.mean(jnp.abs(s_fake - 1))), rtol=1e-6)
-    ld = losses.discriminator_loss(params["disc"], aux["fake"], aux["real"], aux["valid"], cfg)
+    ld = objective.discriminator_loss(params["disc"], aux["fake"], aux["real"], aux["valid"], cfg)
     np.testing.assert_allclose(float(ld), float(jnp.mean(jnp.abs(s_fake)) + jnp.mean(jnp.abs(s_real - 1))), rtol=1e-6)
 
 
@@ -350,7 +351,16 @@ def test_best_azimuth_undoes_a_rotation_of_the_whole_object_about_z():
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, te=False, adv=False, recon=False))
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     b = dict(_batch(bar_samples(4, seed=5)))
-    _, (plain, _) = losses.generator_loss(params, b, jax.random.PRNGKey(1), cfg)
-    _, (free_terms, _) = losses.generator_loss(params, {**b, "azimuth_free": jnp.ones(4, bool)},
+    _, (plain, _) = objective.generator_loss(params, b, jax.random.PRNGKey(1), cfg)
+    _, (free_terms, _) = objective.generator_loss(params, {**b, "azimuth_free": jnp.ones(4, bool)},
                                                jax.random.PRNGKey(1), cfg)
     assert float(free_terms["rot"]) <= float(plain["rot"]) + 1e-6
+
+
+def test_batch_arrays_name_a_missing_key():
+    from jax_assembly.batch import arrays
+    b = {"points": 0, "mask": 1, "rot": 2, "trans": 3, "azimuth_free": 4, "category": "x"}
+    assert set(arrays(b)) == {"points", "mask", "rot", "trans", "azimuth_free"}
+    assert set(arrays(b, optional=False)) == set(BATCH_KEYS)
+    with pytest.raises(KeyError, match="lacks rot"):
+        arrays({"points": 0, "mask": 1, "trans": 3})

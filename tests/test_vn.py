@@ -4,9 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax_assembly import geometry as g
 from jax_assembly import testing as jt
-from jax_assembly import vn
+from jax_assembly import ops, vn
 
 ATOL = 1e-5
 SEEDS = [0, 1, 2]
@@ -214,8 +213,8 @@ def test_channel_mixing_custom_gradient_matches_autodiff():
     k = jax.random.split(jax.random.PRNGKey(6), 3)
     x = jax.random.normal(k[0], (5, 7, 3, 4))
     w = jax.random.normal(k[1], (6, 4))
-    g = jax.random.normal(k[2], (5, 7, 3, 6))
-    got = jax.grad(lambda x, w: jnp.sum(vn.matmul_last(x, w) * g), (0, 1))(x, w)
-    ref = jax.grad(lambda x, w: jnp.sum((x @ w.T) * g), (0, 1))(x, w)
+    dy = jax.random.normal(k[2], (5, 7, 3, 6))
+    got = jax.grad(lambda x, w: jnp.sum(ops.matmul_last(x, w) * dy), (0, 1))(x, w)
+    ref = jax.grad(lambda x, w: jnp.sum((x @ w.T) * dy), (0, 1))(x, w)
     for a, b in zip(got, ref):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)

@@ -145,7 +145,7 @@ def sample_efficiency(title, plot=os.path.join(HERE, "sample_efficiency.png")):
 
 
 def curves(names):
-    from jax_assembly.render import plot_training_curves
+    from jax_assembly.plots import plot_training_curves
     for name in names:
         src = os.path.join(HERE, f"{name}.metrics.jsonl")
         if os.path.exists(src):

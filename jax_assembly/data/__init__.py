@@ -10,31 +10,26 @@ Main entry points:
   ``sample_id``).
 * :func:`read_fragment` - read one mesh or point-cloud fragment file.
 
+Modules: ``errors`` (the exceptions), ``fragment_files`` (reading, sampling, the mesh cache),
+``dataset`` (:class:`AssemblyDataset`: per-epoch poses and batches), ``layouts`` (the folder
+layouts), and the generator's ``shapes``, ``cuts``, ``fracture``, ``generate``, ``meshutil``.
+
 The package is pure numpy / trimesh / manifold3d and never imports model or training code.
 """
 from .generate import DEFAULTS, GENERATOR_VERSION, TASKS, GenerationReport, generate_benchmark
-from .loader import (
-    AssemblyDataset,
-    DataError,
-    DataWarning,
-    Fragment,
-    LayoutError,
-    MeshError,
-    PartCountError,
-    SkipSummary,
-    SplitEntryError,
-    load_breaking_bad,
-    load_fragment_folders,
-    load_nsm,
-    open_dataset,
-    random_rotations,
-    read_fragment,
-    sample_fragment,
-)
+from .dataset import ROTATION_MODES, AssemblyDataset, SampleRecord, SkipSummary, random_rotations
+from .errors import DataError, DataWarning, LayoutError, MeshError, PartCountError, SplitEntryError
+from .fragment_files import FRAGMENT_SUFFIXES, MESH_SUFFIXES, POINT_SUFFIXES, Fragment, read_fragment, sample_fragment
+from .layouts import load_breaking_bad, load_fragment_folders, load_nsm, open_dataset
 from .shapes import CATEGORIES, make_shape
 
 __all__ = [
     "AssemblyDataset",
+    "FRAGMENT_SUFFIXES",
+    "MESH_SUFFIXES",
+    "POINT_SUFFIXES",
+    "ROTATION_MODES",
+    "SampleRecord",
     "CATEGORIES",
     "DEFAULTS",
     "DataError",

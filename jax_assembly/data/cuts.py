@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import manifold3d as mf
 import numpy as np
 
+from .dataset import quaternion_matrix
 from .meshutil import components, from_arrays, to_arrays, written_mesh_problem
 
 __all__ = [
@@ -118,14 +119,8 @@ def slab_arrays(z_GxG, lin_G, depth: float) -> tuple[np.ndarray, np.ndarray]:
 
 def haar_rotation(rng: np.random.Generator) -> np.ndarray:
     """Uniform (Haar) random rotation: a normalised 4-D Gaussian quaternion -> float64 [3, 3]."""
-    w, x, y, z = (q := rng.standard_normal(4)) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    q = rng.standard_normal(4)
+    return quaternion_matrix(q / np.linalg.norm(q))
 
 
 def cut_acceptable(volumes, components, total_volume, min_fraction=MIN_VOLUME_FRACTION):

@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import geometry
 from .._jit import jit
 from ..config import Config, ModelConfig
 from .correlation import correlate, g_proj_init

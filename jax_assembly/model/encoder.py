@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import geometry, graph, vn
+from ..ops import matmul_last
 
 __all__ = ["vn_encoder_init", "vn_encoder_apply", "vn_edge_backbone", "dgcnn_encoder_init", "dgcnn_encoder_apply",
            "fa_encoder_init", "fa_encoder_apply", "encoder_init", "encoder_apply"]
@@ -157,7 +158,7 @@ def _scalar_norm_act(p, y):
 
 
 def _dense(x, w_IxO):
-    return vn.matmul_last(x, w_IxO.T)  # x @ w, with the row-major VJP
+    return matmul_last(x, w_IxO.T)  # x @ w, with the row-major VJP
 
 
 def _scalar_edge_block(p, x_NxC, idx_Nxk):

@@ -1,11 +1,12 @@
 """Checkpoints shipped with the package, usable by name: ``ja.load_checkpoint("mating")``,
 ``bin/assemble --checkpoint fracture``. Each lives in ``jax_assembly/pretrained/<name>/``
-with its config, training command and evaluation table (``README.md``)."""
+with its config, training command and evaluation table (``README.md``); they are written by
+:func:`jax_assembly.train.export.export_checkpoint`. This module imports nothing from the package."""
 from __future__ import annotations
 
 import os
 
-__all__ = ["available", "pretrained_path", "reference_input", "export_checkpoint", "DEFAULT"]
+__all__ = ["available", "pretrained_path", "reference_input", "DEFAULT"]
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT = "fracture"
@@ -35,48 +36,3 @@ def reference_input(config, seed: int = 0):
     pts = rng.normal(size=(P, N, 3)) * [0.2, 0.1, 0.05] + rng.normal(size=(P, 1, 3)) * 0.3
     mask = np.arange(P) < max(P - 1, 2)
     return pts.astype(np.float32), mask
-
-
-def export_checkpoint(workdir: str, name: str, command: str, results_json: str | None = None,
-                      note: str = "") -> str:
-    """Ship a trained run as ``jax_assembly/pretrained/<name>/``: inference parameters
-    (encoder, correlation, pose head; no decoder or discriminator), the config, a README
-    with the command and the evaluation table, and ``reference.npz`` (a fixed input and
-    the outputs the checkpoint must reproduce)."""
-    import json
-    import shutil
-
-    import numpy as np
-
-    import jax_assembly as ja
-    from ..train.checkpoint import load_checkpoint, resolve_checkpoint_dir, save_params
-    from ..train.evaluate import TABLE_COLUMNS
-
-    params, config = load_checkpoint(workdir)
-    step = os.path.basename(resolve_checkpoint_dir(workdir))
-    keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
-    dest = os.path.join(_HERE, name)
-    if os.path.exists(dest):
-        shutil.rmtree(dest)
-    save_params(os.path.join(dest, "checkpoint"), {"gen": keep}, config)
-    pts, mask = reference_input(config)
-    R, t = ja.assemble({"gen": keep}, pts, mask, config)
-    np.savez(os.path.join(dest, "reference.npz"), points=pts, mask=mask, rot=np.asarray(R), trans=np.asarray(t))
-    lines = [f"# Shipped checkpoint `{name}`", "",
-             f"Config `{config.name}` (rot_head={config.model.rot_head}, encoder={config.model.encoder}); "
-             f"the checkpoint of step {step} of a {config.train.steps}-step run on the synthetic "
-             f"`{config.data.subset_name}` benchmark "
-             f"({config.data.min_parts}..{config.data.max_parts} parts, {config.data.num_points} points per part).",
-             "", "Training command (from the repository root):", "", "    " + command, ""]
-    if note:
-        lines += [note, ""]
-    if results_json:
-        res = json.load(open(results_json))
-        head = "| | " + " | ".join(t for _, t, _ in TABLE_COLUMNS) + " |"
-        sep = "|---" * (len(TABLE_COLUMNS) + 1) + "|"
-        row = lambda label, r: f"| {label} | " + " | ".join(f"{r[k] * s:.2f}" for k, _, s in TABLE_COLUMNS) + " |"
-        lines += ["Validation (`bin/eval`, full SO(3) input rotations):", "", head, sep, row("overall", res["overall"])]
-        lines += [row(c, v) for c, v in res["per_category"].items()]
-    with open(os.path.join(dest, "README.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    return dest

@@ -112,10 +112,12 @@ def _is_step_dir(path):
 
 def resolve_checkpoint_dir(path: str) -> str:
     """A checkpoint step directory from: a step dir, a ``checkpoints``/``best`` dir
-    (newest step), or a work dir (its best checkpoint if any, else the newest)."""
+    (newest step), a work dir (its best checkpoint if any, else the newest), or the name of a
+    checkpoint shipped with the package (``"mating"``)."""
+    if not os.path.exists(os.path.expanduser(path)):
+        from ..pretrained import pretrained_path  # a shipped name; FileNotFoundError lists them
+        path = pretrained_path(path)
     path = os.path.abspath(os.path.expanduser(path))
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no checkpoint at {path}")
     if _is_step_dir(path):
         return path
 
@@ -135,9 +137,6 @@ def load_checkpoint(path: str):
     ``path`` may be a work dir, a ``checkpoints``/``best`` dir, a step dir, or the
     name of a pretrained checkpoint shipped with the package.
     """
-    if not os.path.exists(os.path.expanduser(path)):
-        from ..pretrained import pretrained_path  # a shipped name, e.g. "mating"
-        path = pretrained_path(path)
     step_dir = resolve_checkpoint_dir(path)
     with open(os.path.join(step_dir, "config", "metadata")) as f:
         config = from_dict(json.load(f))

@@ -11,7 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._jit import jit
+from ..batch import arrays as batch_arrays
 from ..config import Config
+from ..geometry import apply_pose
 from ..metrics import METRIC_NAMES, object_metrics
 from ..model import forward
 
@@ -50,7 +52,7 @@ def evaluate(params, config: Config, batches: Iterable[dict], keep_predictions=F
     per = defaultdict(list)
     cats, ids, nparts, rots, transs = [], [], [], [], []
     for batch in batches:
-        arrays = {k: batch[k] for k in ("points", "mask", "rot", "trans")}
+        arrays = batch_arrays(batch, optional=False)
         R, t, m = _predict_and_score(params, arrays, config)
         keep = np.asarray(batch["mask"]).any(axis=1)
         for k in METRIC_NAMES:
@@ -123,10 +125,10 @@ def _equivariance_errors(params, batch, Q_Bx3x3, config):
     pts, mask = batch["points"], batch["mask"]
     out = forward(params, pts, mask, config.model)
     c = jnp.mean(pts[:, 0], axis=1, keepdims=True)
-    rotated = pts.at[:, 0].set(jnp.einsum("bij,bnj->bni", Q_Bx3x3, pts[:, 0] - c) + c)
+    rotated = pts.at[:, 0].set(apply_pose(Q_Bx3x3, c[:, 0], pts[:, 0] - c))
     out_q = forward(params, rotated, mask, config.model)
-    A = jnp.einsum("bpij,bpnj->bpni", out["rot"], pts) + out["trans"][:, :, None]
-    A_q = jnp.einsum("bpij,bpnj->bpni", out_q["rot"], rotated) + out_q["trans"][:, :, None]
+    A = apply_pose(out["rot"], out["trans"], pts)
+    A_q = apply_pose(out_q["rot"], out_q["trans"], rotated)
     d = jnp.linalg.norm(A_q - A, axis=-1)                                   # B x P x N
     own = jnp.mean(d[:, 0], axis=-1)
     others = jnp.max(jnp.where(mask[:, 1:, None], d[:, 1:], 0.0), axis=(1, 2))
@@ -145,7 +147,7 @@ def assembly_equivariance(params, config: Config, batches: Iterable[dict], seed:
     own, others = [], []
     key = jax.random.PRNGKey(seed)
     for i, batch in enumerate(batches):
-        arrays = {k: batch[k] for k in ("points", "mask", "rot", "trans")}
+        arrays = batch_arrays(batch, optional=False)
         Q = random_rotation(jax.random.fold_in(key, i), (arrays["points"].shape[0],))
         o, x = _equivariance_errors(params, arrays, Q, config)
         keep = np.asarray(batch["mask"]).any(axis=1)

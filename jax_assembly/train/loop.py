@@ -28,7 +28,8 @@ from ..config import Config, to_dict
 from .checkpoint import Checkpointer
 from .evaluate import evaluate, format_table, summarize, summary_json
 from .state import TrainState, create_state
-from .step import BATCH_KEYS, OPTIONAL_BATCH_KEYS, make_train_step
+from ..batch import arrays as batch_arrays
+from .step import make_train_step
 
 __all__ = ["BatchSource", "ArrayBatchSource", "make_mesh", "shard_batch", "train", "NonFiniteLossError"]
 
@@ -78,7 +79,7 @@ def make_mesh(devices=None):
 
 def shard_batch(batch: dict, mesh=None):
     """``device_put`` the numeric batch entries, split over ``mesh``'s data axis if given."""
-    arrays = {k: batch[k] for k in BATCH_KEYS + OPTIONAL_BATCH_KEYS if k in batch}
+    arrays = batch_arrays(batch)
     if mesh is None:
         return jax.device_put(arrays)
     from jax.sharding import NamedSharding, PartitionSpec as P

@@ -4,19 +4,14 @@ from __future__ import annotations
 import functools
 
 import jax
-import jax.numpy as jnp
 import optax
 
 from .._jit import jit
 from ..config import Config
-from ..losses import discriminator_loss, generator_loss
+from .objective import discriminator_loss, generator_loss
 from .state import TrainState, make_optimizers, make_schedule
 
-__all__ = ["BATCH_KEYS", "OPTIONAL_BATCH_KEYS", "gen_step", "disc_step", "train_step", "make_train_step", "eval_loss"]
-
-BATCH_KEYS = ("points", "mask", "rot", "trans")
-OPTIONAL_BATCH_KEYS = ("azimuth_free",)
-
+__all__ = ["gen_step", "disc_step", "train_step", "make_train_step", "eval_loss"]
 
 def _adv_on(config):
     """The discriminator trains only when the generator uses it (``loss.adv > 0``). Its
