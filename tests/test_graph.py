@@ -92,3 +92,19 @@ def test_edge_linear_equals_linear_of_edge_features():
     f1 = lambda x: jnp.sum(jnp.sin(graph.edge_linear(w, x, idx)))
     f2 = lambda x: jnp.sum(jnp.sin(jnp.einsum("oc,nkcd->nkod", w, graph.edge_features(x, idx))))
     np.testing.assert_allclose(np.asarray(jax.grad(f1)(x)), np.asarray(jax.grad(f2)(x)), atol=1e-4)
+
+
+def test_neighbor_max_value_and_gradient_match_the_gather_then_max():
+    key = jax.random.PRNGKey(7)
+    y = jax.random.normal(key, (3, 40, 5))                                # 3 sets, N=40, C=5
+    pts = jax.random.normal(jax.random.PRNGKey(8), (3, 40, 3))
+    idx = jax.vmap(lambda p: graph.knn(p, 6))(pts)
+    idx = idx.at[:, :, -1].set(idx[:, :, 0])                              # a repeated neighbour too
+    ref = lambda y: jnp.max(jax.vmap(graph.gather_neighbors)(y, idx), axis=2)
+    got = lambda y: jax.vmap(graph.neighbor_max)(y, idx)
+    np.testing.assert_array_equal(np.asarray(jax.jit(got)(y)), np.asarray(ref(y)))
+    w = jax.random.normal(jax.random.PRNGKey(9), (3, 40, 5))
+    g_ref = jax.grad(lambda y: jnp.sum(jnp.sin(ref(y)) * w))(y)
+    g_got = jax.jit(jax.grad(lambda y: jnp.sum(jnp.sin(got(y)) * w)))(y)
+    np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_ref), atol=1e-6)
+    assert float(jnp.abs(g_ref).sum()) > 0

@@ -227,11 +227,12 @@ def _fa_edge_init(key, c_in, c_out):
 
 
 def _fa_edge_apply(p, h_NxC, idx_Nxk):
-    """EdgeConv ``max_j leaky(A (h_j - h_i) + B h_i + b)`` with both maps applied before the gather."""
+    """EdgeConv ``max_j leaky(A (h_j - h_i) + B h_i + b)`` with both maps applied before the
+    gather; the leaky ReLU is monotone, so it is applied after the max over neighbours
+    (:func:`jax_assembly.graph.neighbor_max`, whose gradient is one small scatter)."""
     y = _dense(h_NxC, p["nbr"]["w"])
     z = _dense(h_NxC, p["ctr"]["w"]) + p["ctr"]["b"]
-    e = jax.nn.leaky_relu(jnp.take(y, idx_Nxk, axis=0) + (z - y)[:, None], 0.2)
-    return _layer_norm(jnp.max(e, axis=1), p["ln"])
+    return _layer_norm(jax.nn.leaky_relu(graph.neighbor_max(y, idx_Nxk) + (z - y), 0.2), p["ln"])
 
 
 def _frames(cfg, pts_Nx3):
