@@ -15,7 +15,7 @@ __all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "PAPER_MODEL"
            "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "get"]
 
 ABLATIONS = ("no_corr", "no_te", "no_adv", "baseline")
-MATING_STEPS = 4500
+MATING_STEPS = 9000
 FRACTURE_STEPS = 4500
 
 
@@ -23,12 +23,13 @@ def _replace(config: Config, **sections) -> Config:
     return dataclasses.replace(config, **{k: dataclasses.replace(getattr(config, k), **v) for k, v in sections.items()})
 
 
-RECIPE_MODEL = ModelConfig(encoder="fa", k=16, feat_dim=64, fa_channels=64, fa_width=256, rot_head="vn_svd",
+RECIPE_MODEL = ModelConfig(encoder="fa", k=16, feat_dim=64, fa_channels=32, fa_width=128, rot_head="vn_svd",
                            head_trans="vector", vn_head_channels=(64, 32), te=False, te_frame="assembled",
                            adv=False, recon=False)
 """The architecture that learns on a CPU (see the README's learning section): the frame-averaged
 point encoder, the paper's correlation, an equivariant SVD rotation head whose translation is
-an equivariant vector. It trains on the pose losses alone, as the probe does: the translation
+an equivariant vector, at 512 points per part and half the probe's widths (the probe's best
+candidate: more points at fewer channels). It trains on the pose losses alone, as the probe does: the translation
 embedding (compared in the assembled frame), the adversarial loss and the reconstruction branch
 are switched on with ``--set model.te=True`` etc."""
 
@@ -47,7 +48,7 @@ def _benchmark(name, task, max_parts, batch_size, cuts_per_shape, model, steps) 
         name=name, model=model,
         loss=LossConfig(azimuth_free=REVOLUTION if model.encoder == "fa" else ()),
         data=DataConfig(task=task, num_shapes=280, cuts_per_shape=cuts_per_shape, min_parts=2, max_parts=max_parts,
-                        batch_size=batch_size, num_points=256 if model.encoder == "fa" else 512),
+                        batch_size=batch_size, num_points=512),
         train=TrainConfig(steps=steps, lr=1e-3, disc_lr=1e-4, schedule="cosine", warmup_steps=100, clip_norm=1.0,
                           eval_every=500, ckpt_every=250),
     )

@@ -264,7 +264,7 @@ def test_default_parameter_count():
 
 def test_recipe_parameter_count_by_hand():
     # the CPU recipe's inference network, counted layer by layer from its definition
-    c, w, f = 64, 256, 128                                   # fa_channels, fa_width, 2 * feat_dim
+    c, w, f = 32, 128, 128                                   # fa_channels, fa_width, 2 * feat_dim
     pooled = 2 * w + 1                                       # max + mean pooled features + log scale
     edge = lambda i, o: i * o + (i * o + o) + 2 * o          # neighbour map, centre map + bias, LayerNorm
     encoder = edge(3, c) + edge(c, c) + ((3 + 2 * c) * w + 2 * w) + 2 * (pooled * 3 * f + 3 * f) + (pooled + 1)
@@ -273,10 +273,10 @@ def test_recipe_parameter_count_by_hand():
     head = vn_block(f, 64) + vn_block(64, 32) + 3 * 32 + 32  # two blocks, 3 rotation vectors, u
     p = ja.init_params(jax.random.PRNGKey(0), presets.RECIPE_MODEL)
     assert set(p["gen"]) == {"encoder", "g_proj", "head"} and p["disc"] == {}
-    assert ja.model.count_params(p["gen"]["encoder"]) == encoder == 438274
+    assert ja.model.count_params(p["gen"]["encoder"]) == encoder == 209666
     assert ja.model.count_params(p["gen"]["g_proj"]) == g_proj
     assert ja.model.count_params(p["gen"]["head"]) == head
-    assert ja.model.count_params(p) == 459586
+    assert ja.model.count_params(p) == 230978
 
 
 def test_unknown_compiler_option_is_dropped(monkeypatch):

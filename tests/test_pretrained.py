@@ -73,3 +73,20 @@ def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
     np.testing.assert_array_equal(new["points"], old["points"])
     np.testing.assert_allclose(new["rot"], old["rot"], atol=1e-5)
     np.testing.assert_allclose(new["trans"], old["trans"], atol=1e-5)
+
+
+CHANCE_GD = np.pi / 2 + 2 / np.pi   # mean geodesic distance between two Haar-random rotations (2.207 rad)
+GD_MARGIN = 0.25                     # the shipped model: 1.83 rad on these samples
+MIN_PA = 0.05                        # chance: 0.67 % (random rotations); the shipped model: 12.5 %
+
+
+def test_shipped_mating_model_is_far_from_chance_on_held_out_samples():
+    # 28 test-split samples (2 per category, objects never trained on) stored with the checkpoint
+    from jax_assembly.metrics import object_metrics
+    params, config = ja.load_checkpoint("mating")
+    s = np.load(os.path.join(os.path.dirname(pretrained_path("mating")), "samples.npz"))
+    assert s["points"].shape[0] == 28 and len(set(s["category"].tolist())) == 14
+    R, t = ja.assemble(params, s["points"], s["mask"], config)
+    m = {k: float(np.mean(v)) for k, v in object_metrics(s["points"], s["mask"], R, t, s["rot"], s["trans"]).items()}
+    assert m["gd"] < CHANCE_GD - GD_MARGIN, m
+    assert m["pa"] >= MIN_PA, m

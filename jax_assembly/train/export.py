@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 
 from .. import pretrained
+from ..batch import BATCH_KEYS
 from ..model import assemble
 from .checkpoint import load_checkpoint, resolve_checkpoint_dir, save_params
 from .evaluate import TABLE_COLUMNS
@@ -16,12 +17,14 @@ __all__ = ["export_checkpoint"]
 
 
 def export_checkpoint(workdir: str, name: str, command: str, results_json: str | None = None,
-                      note: str = "", root: str | None = None) -> str:
+                      note: str = "", root: str | None = None, samples: dict | None = None) -> str:
     """Ship a trained run as ``jax_assembly/pretrained/<name>/``: inference parameters
     (encoder, correlation, pose head; no decoder or discriminator), the config, a README
     with the command and the evaluation table, and ``reference.npz`` (a fixed input and
     the outputs the checkpoint must reproduce). ``root``: write under this folder instead of
-    the package's ``pretrained/`` (returns the written ``<root>/<name>``)."""
+    the package's ``pretrained/`` (returns the written ``<root>/<name>``). ``samples``: a batch
+    of held-out objects (:data:`jax_assembly.batch.BATCH_KEYS` and ``category``) stored as
+    ``samples.npz``, on which the shipped-weights test checks the model against chance."""
     params, config = load_checkpoint(workdir)
     step = os.path.basename(resolve_checkpoint_dir(workdir))
     keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
@@ -32,6 +35,9 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     pts, mask = pretrained.reference_input(config)
     R, t = assemble({"gen": keep}, pts, mask, config)
     np.savez(os.path.join(dest, "reference.npz"), points=pts, mask=mask, rot=np.asarray(R), trans=np.asarray(t))
+    if samples is not None:
+        np.savez_compressed(os.path.join(dest, "samples.npz"),
+                            **{k: np.asarray(samples[k]) for k in BATCH_KEYS + ("category",)})
     lines = [f"# Shipped checkpoint `{name}`", "",
              f"Config `{config.name}` (rot_head={config.model.rot_head}, encoder={config.model.encoder}); "
              f"the checkpoint of step {step} of a {config.train.steps}-step run on the synthetic "
