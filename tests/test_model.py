@@ -254,12 +254,23 @@ def test_baseline_encoder_runs_and_is_not_equivariant():
     assert np.all(np.isfinite(np.asarray(R)))
 
 
-def test_default_parameter_count():
-    # encoder + correlation + regressor ~3.1M, as in the reference network
+def test_default_parameter_count_by_hand():
+    # the paper's network at the release's widths (~3.1M, as the reference), layer by layer
+    c, feat, f = 21, 512, 1024                               # edge_channels, feat_dim, 2 * feat_dim
+    block = lambda i, o, share=False: o * i + (1 if share else o) * i + 2 * o  # linear, directions, norm
+    encoder = (block(2, c) + block(c, c) + block(2 * c, c) + block(c, c) + block(2 * c, c)
+               + block(3 * c, feat, share=True)
+               + block(f, f // 2) + block(f // 2, f // 4) + 3 * (f // 4))      # std-feature frame head
+    dense = lambda i, o: i * o + o
+    head = (dense(3 * f, 512) + 2 * 512 + dense(512, 256) + 2 * 256           # trunk with LayerNorms
+            + dense(256, 128) + 2 * 128 + dense(128, 6)                       # 6D rotation
+            + dense(256, 128) + 2 * 128 + dense(128, 3))                      # translation
     cfg = dataclasses.replace(ModelConfig(), recon=False, adv=False)
-    p = ja.init_params(jax.random.PRNGKey(0), cfg)
-    n = sum(x.size for x in jax.tree_util.tree_leaves(p))
-    assert 2.9e6 < n < 3.3e6
+    p = ja.init_params(jax.random.PRNGKey(0), cfg)["gen"]
+    assert ja.model.count_params(p["encoder"]) == encoder
+    assert ja.model.count_params(p["g_proj"]) == 3 * f + f
+    assert ja.model.count_params(p["head"]) == head
+    assert ja.model.count_params(p) == encoder + 4 * f + head == 3129754
 
 
 def test_recipe_parameter_count_by_hand():
