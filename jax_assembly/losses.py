@@ -77,4 +77,4 @@ def best_azimuth(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, free_B):
     c, s = jnp.cos(phi), jnp.sin(phi)
     z, o = jnp.zeros_like(c), jnp.ones_like(c)
     Rz = jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
-    return g.compose_poses(Rz[:, None], jnp.zeros_like(t_BxPx3), R_BxPx3x3, t_BxPx3)
+    return Rz[:, None] @ R_BxPx3x3, jnp.einsum("bij,bpj->bpi", Rz, t_BxPx3)
