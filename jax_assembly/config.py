@@ -41,8 +41,9 @@ class ModelConfig:
     fa_width: int = 256              # fa encoder: channels of its point-wise layer (pooled by max and mean)
     encoder_chunk: int = 0           # >0: encode parts this many at a time, rematerialised (less memory)
     corr: bool = True                # part correlation H_i (False: the "w/o Corr" ablation)
+    corr_residual: bool = False      # H_i = F_i + correlation (keeps the part's own features)
     rot_head: str = "mlp"            # "mlp" (paper, not equivariant) | "vn" (Gram-Schmidt) | "vn_svd" (SVD)
-    head_trans: str = "invariant"    # VN heads' translation: "invariant" (MLP) | "vector" (t = -R u, u equivariant)
+    head_trans: str = "invariant"    # VN heads' translation: "invariant" (MLP) | "vector" (t = -R u, u equivariant) | "canonical" (MLP on R h)
     regressor_widths: Tuple[int, ...] = (512, 256)
     head_hidden: int = 128
     vn_head_channels: Tuple[int, ...] = (256, 64)
@@ -96,7 +97,8 @@ class LossConfig:
     """Loss weights (paper section 4.5)."""
 
     rot: float = 1.0                 # geodesic rotation
-    trans: float = 1.0               # L2 translation
+    trans: float = 1.0               # L2 translation (squared distance)
+    trans_dist: float = 0.0          # translation distance, not squared (gradient of unit size)
     point: float = 1.0               # chamfer on re-posed points
     recon: float = 1.0               # canonical reconstruction chamfer
     embed: float = 0.1               # translation embedding

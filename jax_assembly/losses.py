@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from . import geometry as g
 
-__all__ = ["rotation_loss", "translation_loss", "point_loss", "reconstruction_loss", "embedding_loss",
+__all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
            "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth"]
 
 
@@ -24,6 +24,12 @@ def rotation_loss(R_BxPx3x3, R_gt, mask_BxP):
 def translation_loss(t_BxPx3, t_gt, mask_BxP):
     """Mean squared L2 distance between predicted and ground-truth translations."""
     return g.masked_mean(jnp.sum((t_BxPx3 - t_gt) ** 2, axis=-1), mask_BxP)
+
+
+def translation_distance_loss(t_BxPx3, t_gt, mask_BxP, eps=1e-6):
+    """Mean L2 distance (not squared) between predicted and ground-truth translations: its
+    gradient keeps unit size as the error shrinks, like the geodesic rotation loss's."""
+    return g.masked_mean(jnp.sqrt(jnp.sum((t_BxPx3 - t_gt) ** 2, axis=-1) + eps * eps), mask_BxP)
 
 
 def point_loss(pred_BxPxNx3, gt_BxPxNx3, mask_BxP):

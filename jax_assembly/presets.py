@@ -11,7 +11,7 @@ import dataclasses
 
 from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
 
-__all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "PAPER_MODEL", "default", "mating", "fracture", "fracture20",
+__all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "RECIPE_LOSS", "PAPER_MODEL", "default", "mating", "fracture", "fracture20",
            "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "get"]
 
 ABLATIONS = ("no_corr", "no_te", "no_adv", "baseline")
@@ -24,14 +24,21 @@ def _replace(config: Config, **sections) -> Config:
 
 
 RECIPE_MODEL = ModelConfig(encoder="fa", k=16, feat_dim=64, fa_channels=32, fa_width=128, rot_head="vn_svd",
-                           head_trans="vector", vn_head_channels=(64, 32), te=False, te_frame="assembled",
-                           adv=False, recon=False)
+                           head_trans="vector", vn_head_channels=(64, 32), corr=False, te=False,
+                           te_frame="assembled", adv=False, recon=False)
 """The architecture that learns on a CPU (see the README's learning section): the frame-averaged
-point encoder, the paper's correlation, an equivariant SVD rotation head whose translation is
-an equivariant vector, at 512 points per part and half the probe's widths (the probe's best
-candidate: more points at fewer channels). It trains on the pose losses alone, as the probe does: the translation
-embedding (compared in the assembled frame), the adversarial loss and the reconstruction branch
-are switched on with ``--set model.te=True`` etc."""
+point encoder, an equivariant SVD rotation head whose translation is an equivariant vector, at
+512 points per part and widths 32/128 (the probe's candidate "more points at fewer channels"),
+without the paper's part correlation (on the probe it passes on only 4 vectors of each part's
+feature and halves the translation's progress; ``--set model.corr=True`` or
+``model.corr_residual=True`` bring it back). It trains on the pose losses alone, with the
+translation distance term (:data:`RECIPE_LOSS`): the translation embedding (compared in the
+assembled frame), the adversarial loss and the reconstruction branch are switched on with
+``--set model.te=True`` etc."""
+
+RECIPE_LOSS = dict(trans_dist=1.0)
+"""The recipe's loss weights on top of the paper's: the translation distance (not squared), whose
+gradient does not vanish as the error shrinks (probe: PA 59 -> 78 % at 300 steps)."""
 
 PAPER_MODEL = ModelConfig()
 """The paper's architecture with the release's widths: VN-DGCNN, MLP pose regressor."""
@@ -46,7 +53,7 @@ def _benchmark(name, task, max_parts, batch_size, cuts_per_shape, model, steps) 
     # recipe's pose losses ignore the arbitrary azimuth of surfaces of revolution
     return Config(
         name=name, model=model,
-        loss=LossConfig(azimuth_free=REVOLUTION if model.encoder == "fa" else ()),
+        loss=LossConfig(**(dict(RECIPE_LOSS, azimuth_free=REVOLUTION) if model.encoder == "fa" else {})),
         data=DataConfig(task=task, num_shapes=280, cuts_per_shape=cuts_per_shape, min_parts=2, max_parts=max_parts,
                         batch_size=batch_size, num_points=512),
         train=TrainConfig(steps=steps, lr=1e-3, disc_lr=1e-4, schedule="cosine", warmup_steps=100, clip_norm=1.0,
@@ -119,14 +126,13 @@ def probe() -> Config:
     ``--set data.root=R --set data.subset=S --set data.generate=False`` runs it on the train
     split of any Breaking-Bad-layout folder instead.
     """
-    model = ModelConfig(encoder="fa", rot_head="vn_svd", head_trans="vector", k=16, feat_dim=64,
-                        vn_head_channels=(64, 32), recon=False, te=False, adv=False)
+    model = RECIPE_MODEL
     return Config(
         name="probe", model=model,
         data=DataConfig(task="mating", root="data/probe", subset="probe", categories=("Bracket", "Mug"),
                         num_shapes=2, cuts_per_shape=4, val_fraction=0.0, test_fraction=0.0, min_parts=2,
-                        max_parts=2, num_points=256, batch_size=8, eval_batch_size=8, eval_split="train"),
-        loss=LossConfig(recon=0.0, embed=0.0, adv=0.0),
+                        max_parts=2, num_points=512, batch_size=8, eval_batch_size=8, eval_split="train"),
+        loss=LossConfig(recon=0.0, embed=0.0, adv=0.0, **RECIPE_LOSS),
         train=TrainConfig(steps=1000, lr=1e-3, schedule="cosine", warmup_steps=50, log_every=25, eval_every=250,
                           ckpt_every=250),
     )

@@ -20,6 +20,11 @@ def test_rotation_and_translation_terms_average_valid_parts_only():
     assert float(losses.rotation_loss(R, R_gt, mask)) == pytest.approx((0.3 + 1.1) / 2, abs=1e-4)
     t = jnp.array([[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [9.0, 9.0, 9.0]]])
     assert float(losses.translation_loss(t, jnp.zeros_like(t), mask)) == pytest.approx((1.0 + 4.0) / 2)
+    assert float(losses.translation_distance_loss(t, jnp.zeros_like(t), mask)) == pytest.approx((1.0 + 2.0) / 2)
+    # the distance term's gradient has unit size whatever the error's size
+    for scale in (1.0, 1e-3):
+        grad = jax.grad(lambda x: losses.translation_distance_loss(x, jnp.zeros_like(x), mask))(t * scale)
+        np.testing.assert_allclose(np.linalg.norm(np.asarray(grad)[0, :2], axis=-1), [0.5, 0.5], rtol=1e-3)
 
 
 def test_point_term_is_the_chamfer_of_posed_parts():

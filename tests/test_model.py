@@ -67,6 +67,25 @@ def test_H_equivariant_to_own_rotation_invariant_to_others(h_setup, seed):
     assert _rel(H_i[1], H[1]) <= 1e-6  # other objects untouched
 
 
+def test_residual_correlation_keeps_the_part_and_its_symmetries():
+    """``corr_residual``: H_i = F_i + (the paper's correlation), equivariant to part i's own
+    rotation, invariant to the other parts' rotations."""
+    from jax_assembly.model.correlation import correlate
+    cfg = dataclasses.replace(TINY, corr_residual=True)
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))
+    pts = _parts(3)
+    mask = jnp.ones(pts.shape[:2], bool)
+    out = fwd(pts, mask)
+    want = out["F"] + correlate(params["gen"]["g_proj"], out["F"], out["inv"], mask)
+    np.testing.assert_allclose(np.asarray(out["H"]), np.asarray(want), rtol=1e-5, atol=1e-6)
+    assert _rel(out["H"], out["F"]) > 1e-2  # the correlation term is there
+    Q = _rot(7)
+    H_i = fwd(_rotate_part(pts, 0, 2, Q), mask)["H"]
+    assert _rel(H_i[0, 2], out["H"][0, 2] @ Q.T) <= 1e-5
+    assert _rel(H_i[0, 0], out["H"][0, 0]) <= 1e-5 and _rel(H_i[0, 1], out["H"][0, 1]) <= 1e-5
+
+
 def _assembled(out, pts):
     return g.apply_pose(out["rot"][..., None, :, :], out["trans"][..., None, :], pts[..., None, :, :])[..., 0, :, :]
 
@@ -279,15 +298,17 @@ def test_recipe_parameter_count_by_hand():
     pooled = 2 * w + 1                                       # max + mean pooled features + log scale
     edge = lambda i, o: i * o + (i * o + o) + 2 * o          # neighbour map, centre map + bias, LayerNorm
     encoder = edge(3, c) + edge(c, c) + ((3 + 2 * c) * w + 2 * w) + 2 * (pooled * 3 * f + 3 * f) + (pooled + 1)
-    g_proj = 3 * f + f
     vn_block = lambda i, o: 2 * i * o + 2 * o                # linear, direction map, norm gamma/beta
     head = vn_block(f, 64) + vn_block(64, 32) + 3 * 32 + 32  # two blocks, 3 rotation vectors, u
     p = ja.init_params(jax.random.PRNGKey(0), presets.RECIPE_MODEL)
-    assert set(p["gen"]) == {"encoder", "g_proj", "head"} and p["disc"] == {}
+    assert set(p["gen"]) == {"encoder", "head"} and p["disc"] == {}  # no correlation, no G projection
     assert ja.model.count_params(p["gen"]["encoder"]) == encoder == 209666
-    assert ja.model.count_params(p["gen"]["g_proj"]) == g_proj
     assert ja.model.count_params(p["gen"]["head"]) == head
-    assert ja.model.count_params(p) == 230978
+    assert ja.model.count_params(p) == encoder + head == 230466
+    # with the paper's correlation switched back on, its G projection Linear(3 -> f) is added
+    with_corr = ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(presets.RECIPE_MODEL, corr=True))
+    assert ja.model.count_params(with_corr["gen"]["g_proj"]) == 3 * f + f
+    assert ja.model.count_params(with_corr) == 230466 + 4 * f
 
 
 def test_unknown_compiler_option_is_dropped(monkeypatch):
@@ -316,7 +337,7 @@ def test_cpu_compiler_options_probe_and_nested_use():
 
 
 @pytest.mark.parametrize("n_vectors", [2, 3])
-@pytest.mark.parametrize("trans", ["invariant", "vector"])
+@pytest.mark.parametrize("trans", ["invariant", "vector", "canonical"])
 def test_vn_head_alone_is_equivariant(n_vectors, trans):
     """The VN pose head on its own: R(H Q^T) = R(H) Q^T and t(H Q^T) = t(H)."""
     from jax_assembly.model import heads

@@ -1,11 +1,14 @@
 """Markdown table of the probe candidates (docs/results/probe300/*.json, written by
-docs/results/probe_queue.sh): fresh-sample GD, PA, RMSE(T) and the stability figure."""
+docs/results/probe_queue.sh, or docs/results/probe_translation/*.json, written by
+docs/results/probe_translation.sh): fresh-sample GD, PA, RMSE(T) and the stability figure."""
 import json
 import sys
 from pathlib import Path
 
 ORDER = ["recipe", "vn_gram_schmidt", "vn_svd", "vn_svd_attention_pool", "vn_svd_covariance", "vn_svd_cross",
-         "vn_svd_eps0", "vn_svd_k32", "recipe_k32", "recipe_n512_small", "recipe_point10", "recipe_const_lr"]
+         "vn_svd_eps0", "vn_svd_k32", "recipe_k32", "recipe_n512_small", "recipe_point10", "recipe_const_lr",
+         "n512_base", "n512_canon", "n512_canon_sg", "n512_headnorm_none", "n512_nocorr", "n512_nocorr_tdist",
+         "n512_resid_tdist", "n512_nocorr_tdist_1000"]
 
 
 def main(folder="docs/results/probe300"):

@@ -32,7 +32,7 @@ def init_params(key, config):
     """Parameter pytree ``{"gen": {...}, "disc": {...}}``.
 
     ``gen`` holds everything the generator optimiser trains (encoder, ``G``
-    projection, pose heads, decoder); ``disc`` the discriminator (empty when
+    projection when ``corr`` is on, pose heads, decoder); ``disc`` the discriminator (empty when
     ``model.adv`` is off). There is no normalisation state (see :mod:`jax_assembly.vn`).
     """
     cfg = model_config(config)
@@ -40,8 +40,9 @@ def init_params(key, config):
         raise ValueError(f"unknown te_frame {cfg.te_frame!r}; expected one of {_TE_FRAMES}")
     ks = jax.random.split(key, 6)
     f = cfg.f
-    gen = {"encoder": encoder_init(ks[0], cfg), "g_proj": g_proj_init(ks[1], f),
-           "head": pose_head_init(ks[2], cfg)}
+    gen = {"encoder": encoder_init(ks[0], cfg), "head": pose_head_init(ks[2], cfg)}
+    if cfg.corr:
+        gen["g_proj"] = g_proj_init(ks[1], f)
     if cfg.recon:
         gen["decoder"] = Decoder(tuple(cfg.recon_widths), cfg.recon_points).init(ks[3], jnp.zeros((f, 3)))["params"]
     disc = {}
@@ -128,7 +129,12 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
         F, inv = F[:, :-1], inv[:, :-1]
     else:
         F, inv = encode_parts(gen, centred, cfg)
-    H = correlate(gen["g_proj"], F, inv, mask) if cfg.corr else F
+    H = F
+    if cfg.corr:
+        # the paper's H_i = mean_j G_j F_i passes on only 4 vectors of F_i (see correlate);
+        # the residual form adds them to F_i itself
+        C = correlate(gen["g_proj"], F, inv, mask)
+        H = F + C if cfg.corr_residual else C
     R, t_c = pose_head_apply(gen["head"], H, cfg)
     # the heads pose the centred part: R (x - c) + t_c = R x + (t_c - R c)
     trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid)

@@ -54,8 +54,9 @@ class MLPPoseHead(nn.Module):
 def vn_head_init(key, f, channels, hidden, n_vectors=2, trans="invariant"):
     """Exactly equivariant head: VN blocks ``f -> channels...``, ``n_vectors`` output
     vectors for the rotation (2: Gram-Schmidt, 3: nearest rotation by SVD), and for the
-    translation either a learned frame giving invariant features for an MLP
-    (``trans="invariant"``) or one more output vector (``trans="vector"``)."""
+    translation a learned frame giving invariant features for an MLP
+    (``trans="invariant"``), one more output vector (``trans="vector"``), or an MLP on the
+    features turned into the predicted assembled frame (``trans="canonical"``)."""
     if trans not in VN_HEAD_TRANS:
         raise ValueError(f"unknown translation mode {trans!r}; expected one of {VN_HEAD_TRANS}")
     keys = jax.random.split(key, len(channels) + 3)
@@ -66,13 +67,15 @@ def vn_head_init(key, f, channels, hidden, n_vectors=2, trans="invariant"):
     p = {"blocks": blocks, "rot": vn.linear_init(keys[-3], c_in, n_vectors)}
     if trans == "vector":
         p["trans_vec"] = vn.linear_init(keys[-2], c_in, 1)
+    elif trans == "canonical":
+        p["trans_canonical"] = MLP((hidden,), 3).init(keys[-1], jnp.zeros((c_in * 3,)))["params"]
     else:
         p["frame"] = vn.linear_init(keys[-2], c_in, 3)
         p["trans"] = MLP((hidden,), 3).init(keys[-1], jnp.zeros((c_in * 3,)))["params"]
     return p
 
 
-VN_HEAD_TRANS = ("invariant", "vector")
+VN_HEAD_TRANS = ("invariant", "vector", "canonical")
 
 
 def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms"):
@@ -87,7 +90,11 @@ def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms"):
     Translation (of the centred part): with a ``trans_vec`` map the head predicts, as an
     equivariant vector ``u``, where the assembled object's origin lies relative to the part,
     and returns ``t = -R u`` (the part is placed so that that point lands on the origin);
-    otherwise an MLP on invariant features of a learned frame predicts ``t`` directly.
+    with ``trans_canonical`` an MLP reads the features in the predicted assembled frame
+    (``R v`` for every vector ``v`` of ``h``, invariant because ``R(Q X) = R(X) Q.T``) and
+    predicts ``t`` there, so its size and direction are free parameters of a plain MLP
+    rather than a combination of normalised VN vectors; otherwise an MLP on invariant
+    features of a learned frame predicts ``t`` directly.
     """
     h = H_fx3
     for p in params["blocks"]:
@@ -99,6 +106,10 @@ def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms"):
         R = geometry.nearest_rotation(v)                         # = nearest_rotation(B).T
     if "trans_vec" in params:
         t = -R @ vn.linear_apply(params["trans_vec"], h)[0]
+        return R, t
+    if "trans_canonical" in params:
+        x = (h @ jax.lax.stop_gradient(R).T).reshape(-1)  # the translation loss does not steer R
+        t = MLP((hidden,), 3).apply({"params": params["trans_canonical"]}, x)
         return R, t
     frame = vn.linear_apply(params["frame"], h)                  # 3 x 3
     inv = jnp.einsum("cd,kd->ck", h, frame).reshape(-1)          # invariant

@@ -21,6 +21,7 @@ GENERATOR_TERMS = {
     # name: (LossConfig weight field, term(ctx) -> scalar); ctx holds the predictions and targets
     "rot": ("rot", lambda c: losses.rotation_loss(c["R"], c["R_gt"], c["mask"])),
     "trans": ("trans", lambda c: losses.translation_loss(c["t"], c["t_gt"], c["mask"])),
+    "trans_dist": ("trans_dist", lambda c: losses.translation_distance_loss(c["t"], c["t_gt"], c["mask"])),
     "point": ("point", lambda c: losses.point_loss(c["pred_pts"], c["gt_pts"], c["mask"])),
     "recon": ("recon", lambda c: losses.reconstruction_loss(c["recon"](), c["gt_pts"], c["mask"])),
     "embed": ("embed", lambda c: losses.embedding_loss(c["H"], c["F_whole"], c["mask"], c["R_embed"])),
