@@ -227,7 +227,7 @@ def override(config: Config, assignments) -> Config:
 def load_config_file(path: str) -> Config:
     """Import a Python config file and call its ``get_config()``.
 
-    ``path:arg`` passes ``arg`` to ``get_config(arg)`` (e.g. ``configs/no_corr.py:fracture``).
+    ``path:arg`` passes ``arg`` to ``get_config(arg)`` (e.g. ``configs/no_corr.py:fracture_paper``).
     """
     arg = None
     if ":" in os.path.basename(path):

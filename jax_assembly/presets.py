@@ -155,7 +155,8 @@ def ablation(base: str, which: str) -> Config:
     flag = {"no_corr": "corr", "no_te": "te", "no_adv": "adv"}.get(which)
     if flag and not getattr(c.model, flag):
         raise ValueError(f"{which} of {base!r} changes nothing: {base} already has model.{flag}=False "
-                         f"(the CPU recipe trains on the pose losses alone); ablate a *_paper preset, "
+                         f"(the CPU recipe has no part correlation, translation embedding or adversarial loss); "
+                         f"ablate a *_paper preset, "
                          f"e.g. configs/{which}.py:{base.split('_')[0]}_paper")
     return dataclasses.replace(_replace(c, model=changes[which]), name=f"{c.name}_{which}")
 

@@ -39,8 +39,8 @@ def test_config_files_load_and_match_presets():
     for n in names:
         c = load_config_file(os.path.join(ROOT, "configs", f"{n}.py"))
         assert isinstance(c, Config)
-    frac = load_config_file(os.path.join(ROOT, "configs", "no_corr.py:fracture"))
-    assert frac.model.corr is False and frac.data.max_parts == 8 and frac.name == "fracture_no_corr"
+    frac = load_config_file(os.path.join(ROOT, "configs", "no_corr.py:fracture_paper"))
+    assert frac.model.corr is False and frac.data.max_parts == 8 and frac.name == "fracture_paper_no_corr"
     base = load_config_file(os.path.join(ROOT, "configs", "baseline.py"))  # the recipe without its frames
     assert (base.model.encoder, base.model.frame) == ("fa", "none")
     assert load_config_file(os.path.join(ROOT, "configs", "baseline.py:mating_paper")).model.encoder == "dgcnn"
@@ -48,6 +48,8 @@ def test_config_files_load_and_match_presets():
     assert presets.get("mating_paper_no_te").model.te is False
     with pytest.raises(ValueError, match="changes nothing"):
         presets.get("mating_no_te")  # the recipe has no translation embedding to remove
+    with pytest.raises(ValueError, match="changes nothing"):
+        presets.get("fracture_no_corr")  # nor a part correlation
     with pytest.raises(FileNotFoundError):
         load_config_file("configs/nope.py")
 

@@ -38,10 +38,11 @@ def test_probe_learns_rotations_under_resampling(tmp_path):
     """4 parts (2 cuts of one Bracket), 128 fresh points each per step, 500 steps: the mean
     geodesic error on fresh samples and rotations must fall below half of chance (1.1 rad).
 
-    Measured on a 2-core machine: this recipe ends at 0.85 rad. The model this project had
-    before (``_probe_gd(tmp_path, encoder="vn", rot_head="vn", head_trans="invariant")``, the
-    VN-DGCNN encoder with the VN head, the same budget and widths) ends at 1.91 rad, so the
-    test fails on it; at 250 steps and 96 points the recipe itself only reached 1.23.
+    Measured on a 2-core machine: this recipe ends at 0.94 rad (0.85 with the part correlation
+    on and the squared translation loss only). The model this project had before
+    (``_probe_gd(tmp_path, encoder="vn", rot_head="vn", head_trans="invariant", corr=True)``,
+    the VN-DGCNN encoder with the VN head, the same budget and widths) ends at 1.93 rad, so
+    the test fails on it; at 250 steps and 96 points the recipe itself only reached 1.23.
     """
     gd = _probe_gd(tmp_path)
     assert gd < 0.5 * CHANCE_GD, gd
