@@ -68,7 +68,7 @@ def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
     assert dest == os.path.join(str(tmp_path), "copy")
     assert "bin/train --config configs/mating.py" in open(os.path.join(dest, "README.md")).read()
     params, config = ja.load_checkpoint(os.path.join(dest, "checkpoint"))
-    assert set(params["gen"]) == {"encoder", "g_proj", "head"}
+    assert set(params["gen"]) == {"encoder", "head"}  # the recipe has no part correlation
     new, old = (np.load(os.path.join(d, "reference.npz")) for d in (dest, os.path.dirname(pretrained_path("mating"))))
     np.testing.assert_array_equal(new["points"], old["points"])
     np.testing.assert_allclose(new["rot"], old["rot"], atol=1e-5)
@@ -76,8 +76,8 @@ def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
 
 
 CHANCE_GD = np.pi / 2 + 2 / np.pi   # mean geodesic distance between two Haar-random rotations (2.207 rad)
-GD_MARGIN = 0.25                     # the shipped model: 1.83 rad on these samples
-MIN_PA = 0.05                        # chance: 0.67 % (random rotations); the shipped model: 12.5 %
+GD_MARGIN = 0.35                     # the shipped model: 1.71 rad on these samples
+MIN_PA = 0.15                        # chance: 0.67 % (random rotations); the shipped model: 26.8 %
 
 
 def test_shipped_mating_model_is_far_from_chance_on_held_out_samples():

@@ -364,3 +364,20 @@ def test_batch_arrays_name_a_missing_key():
     assert set(arrays(b, optional=False)) == set(BATCH_KEYS)
     with pytest.raises(KeyError, match="lacks rot"):
         arrays({"points": 0, "mask": 1, "trans": 3})
+
+
+def test_checkpoint_with_parameters_the_model_no_longer_builds_still_loads(tmp_path):
+    """A run without part correlation saved with a G projection (as runs made before the
+    projection became optional were): it loads, the unused entry is dropped, the rest is exact."""
+    from jax_assembly.train import load_checkpoint, save_params
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, corr=False))
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    assert "g_proj" not in params["gen"]
+    with_corr = ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(cfg.model, corr=True))
+    stored = {"gen": dict(params["gen"], g_proj=with_corr["gen"]["g_proj"])}
+    save_params(str(tmp_path / "old"), stored, cfg)
+    loaded, loaded_cfg = load_checkpoint(str(tmp_path / "old"))
+    assert loaded_cfg.model.corr is False and set(loaded["gen"]) == set(params["gen"])
+    for a, b in zip(jax.tree_util.tree_leaves(loaded["gen"]), jax.tree_util.tree_leaves(params["gen"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -144,16 +144,35 @@ def load_checkpoint(path: str):
     stored = ocp.StandardCheckpointer().metadata(os.path.join(step_dir, "params"))
     stored_tree = getattr(stored, "item_metadata", stored)
     stored_tree = getattr(stored_tree, "tree", stored_tree)
-    # inference-only checkpoints may omit the decoder / discriminator
-    abstract = _prune_like(abstract, stored_tree)
-    params = ocp.StandardCheckpointer().restore(os.path.join(step_dir, "params"), abstract)
-    return params, config
+    # inference-only checkpoints may omit the decoder / discriminator; checkpoints written
+    # before a module was made optional may hold parameters the model no longer builds
+    # (e.g. the G projection of a run without part correlation): restored, then dropped
+    target = _align(abstract, stored_tree)
+    params = ocp.StandardCheckpointer().restore(os.path.join(step_dir, "params"), target)
+    return _prune_like(params, abstract), config
 
 
-def _prune_like(abstract, stored):
+def _prune_like(tree, like):
+    """``tree`` restricted to the keys present in ``like`` (recursively)."""
+    if isinstance(tree, dict) and isinstance(like, dict):
+        return {k: _prune_like(v, like[k]) for k, v in tree.items() if k in like}
+    return tree
+
+
+def _align(abstract, stored):
+    """The restore target: ``abstract``'s entries that are stored, plus stored entries the
+    model does not build (as shape/dtype structs from the stored metadata)."""
     if isinstance(abstract, dict) and isinstance(stored, dict):
-        return {k: _prune_like(v, stored[k]) for k, v in abstract.items() if k in stored}
+        out = {k: _align(v, stored[k]) for k, v in abstract.items() if k in stored}
+        out.update({k: _from_metadata(v) for k, v in stored.items() if k not in abstract})
+        return out
     return abstract
+
+
+def _from_metadata(stored):
+    if isinstance(stored, dict):
+        return {k: _from_metadata(v) for k, v in stored.items()}
+    return jax.ShapeDtypeStruct(tuple(stored.shape), stored.dtype)
 
 
 def save_params(path: str, params, config: Config):

@@ -51,7 +51,9 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
         head = "| | " + " | ".join(t for _, t, _ in TABLE_COLUMNS) + " |"
         sep = "|---" * (len(TABLE_COLUMNS) + 1) + "|"
         row = lambda label, r: f"| {label} | " + " | ".join(f"{r[k] * s:.2f}" for k, _, s in TABLE_COLUMNS) + " |"
-        lines += ["Validation (`bin/eval`, full SO(3) input rotations):", "", head, sep, row("overall", res["overall"])]
+        split = res.get("meta", {}).get("split", "val")
+        lines += [f"`bin/eval --split {split}` (full SO(3) input rotations):", "", head, sep,
+                  row("overall", res["overall"])]
         lines += [row(c, v) for c, v in res["per_category"].items()]
     with open(os.path.join(dest, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
