@@ -5,20 +5,11 @@
 # same objects (4 repeats) with the stability figure. Resumable: finished runs are skipped.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-PY=${PY:-python}
 STEPS=${STEPS:-300}
-run() {  # name, --set overrides...
-  local name=$1; shift
-  local wd=runs/probe300/$name
-  if [ ! -f "$wd/eval_train.json" ]; then
-    $PY bin/train --config configs/probe.py --workdir "$wd" --no-progress --set train.steps=$STEPS \
-      --set train.eval_every=0 "$@" > "$wd.log" 2>&1 || { echo "FAILED $name"; return; }
-    $PY bin/eval --workdir "$wd" --split train --repeats 4 --stability >> "$wd.log" 2>&1
-  fi
-  cp "$wd/eval_train.json" "docs/results/probe300/$name.json"
-  echo "done $name"
-}
-mkdir -p runs/probe300 docs/results/probe300
+source docs/results/probe_run.sh
+# the probe config these rows were measured with (before the translation changes)
+BASE="--set data.num_points=256 --set model.fa_channels=64 --set model.fa_width=256 --set model.corr=True --set loss.trans_dist=0"
+run() { local name=$1; shift; probe_run probe300 "$name" "$STEPS" $BASE "$@"; }
 VN="--set model.encoder=vn --set model.rot_head=vn_svd --set model.head_trans=vector"
 run recipe
 run vn_svd $VN

@@ -7,20 +7,9 @@
 # at its full 1000 steps. Resumable: finished runs are skipped.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-PY=${PY:-python}
 OLD="--set model.corr=True --set loss.trans_dist=0"
-run() {  # name, steps, --set overrides...
-  local name=$1 steps=$2; shift 2
-  local wd=runs/probe_translation/$name
-  mkdir -p runs/probe_translation docs/results/probe_translation
-  if [ ! -f "$wd/eval_train.json" ]; then
-    $PY bin/train --config configs/probe.py --workdir "$wd" --no-progress --set train.steps=$steps \
-      --set train.eval_every=0 "$@" > "$wd.log" 2>&1 || { echo "FAILED $name"; return; }
-    $PY bin/eval --workdir "$wd" --split train --repeats 4 --stability >> "$wd.log" 2>&1
-  fi
-  cp "$wd/eval_train.json" "docs/results/probe_translation/$name.json"
-  echo "done $name"
-}
+source docs/results/probe_run.sh
+run() { probe_run probe_translation "$@"; }  # name, steps, --set overrides...
 run n512_base 300 $OLD
 run n512_canon_sg 300 $OLD --set model.head_trans=canonical
 run n512_headnorm_none 300 $OLD --set model.head_norm=none
