@@ -92,6 +92,12 @@ class DataConfig:
         return self.subset or self.task
 
 
+SYMMETRIC_MODES = ("none", "part", "object")
+SYMMETRY_POINTS = 1024
+"""Points of the whole assembled object on which :func:`jax_assembly.losses.best_symmetry`
+tests a turn (fewer when the object has fewer)."""
+
+
 @dataclass(frozen=True)
 class LossConfig:
     """Loss weights (paper section 4.5)."""
@@ -105,6 +111,15 @@ class LossConfig:
     adv: float = 0.05                # generator adversarial term L_G; 0 also stops training the discriminator
     azimuth_free: Tuple[str, ...] = ()  # categories whose pose losses take the best rotation of the whole
                                      # predicted object about z first (surfaces of revolution have no azimuth)
+    symmetric: str = "none"          # "part" | "object": pose losses take the closest of the turns that map the
+                                     # assembled object onto itself first, per part or per object (quarter
+                                     # turns about z, flips; see jax_assembly.losses.best_symmetry); "none"
+    sym_threshold: float = 0.0025    # chamfer (at SYMMETRY_POINTS points) under which a turn maps the object
+                                     # onto itself
+
+    def __post_init__(self):
+        if self.symmetric not in SYMMETRIC_MODES:
+            raise ValueError(f"unknown loss.symmetric {self.symmetric!r}; expected one of {SYMMETRIC_MODES}")
 
 
 @dataclass(frozen=True)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import geometry as g
 
 __all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
-           "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth"]
+           "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth",
+           "SYMMETRY_TURNS", "best_symmetry"]
 
 
 def rotation_loss(R_BxPx3x3, R_gt, mask_BxP):
@@ -84,3 +86,46 @@ def best_azimuth(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, free_B):
     z, o = jnp.zeros_like(c), jnp.ones_like(c)
     Rz = jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
     return Rz[:, None] @ R_BxPx3x3, jnp.einsum("bij,bpj->bpi", Rz, t_BxPx3)
+
+
+def _turns():
+    c = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], np.float64)        # a quarter turn about z
+    flip = np.diag([1.0, -1.0, -1.0])                                    # a half turn about x
+    quarter = [np.linalg.matrix_power(c, k) for k in range(4)]
+    return np.stack(quarter + [flip @ q for q in quarter]).astype(np.float32)
+
+
+SYMMETRY_TURNS = _turns()
+"""The candidate turns of :func:`best_symmetry`, ``[8, 3, 3]``: the quarter turns about z and
+the same after a half turn about x (the symmetries a box, a table or a stool can have in the
+canonical z-up frame); the identity first."""
+
+
+def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_BxP, threshold, per_part=True,
+                  turns_Gx3x3=None):
+    """The predicted poses turned by the inverse of the candidate turn ``g`` (about the
+    origin, the object's centroid; default :data:`SYMMETRY_TURNS`) that brings them closest
+    to the ground truth, among the turns that map the GT-assembled object onto itself:
+    ``chamfer(g W, W) < threshold`` for the whole object's GT points ``W`` (``[B, M, 3]``,
+    valid where ``valid_BxM``). Such a turn makes every part's target ``(g R_gt, g t_gt)`` an
+    equally good answer that no network can tell from the true one (the cut of a symmetric
+    object is drawn in a uniformly random direction), so the pose losses stop asking for
+    one of them. The identity always qualifies; an object without such a symmetry keeps its
+    poses. ``per_part``: each part takes its own closest turn (a network whose parts see
+    nothing of each other); otherwise one turn per object.
+
+    "Closest" maximises ``tr(R^T g R_gt) + t . g t_gt`` (summed over the object's valid parts
+    when ``per_part`` is False), the chordal distance as in :func:`best_azimuth`. The choice
+    carries no gradient. Returns ``(g^T R, g^T t)``.
+    """
+    G = jnp.asarray(SYMMETRY_TURNS if turns_Gx3x3 is None else turns_Gx3x3, R_BxPx3x3.dtype)
+    W = jax.lax.stop_gradient(whole_BxMx3)
+    ok_GxB = jax.lax.map(lambda turn: g.chamfer_distance(W @ turn.T, W, valid_BxM, valid_BxM) < threshold, G)
+    M = R_BxPx3x3 @ jnp.swapaxes(R_gt, -1, -2) + t_BxPx3[..., :, None] * t_gt[..., None, :]   # B x P x 3 x 3
+    M = jax.lax.stop_gradient(M)
+    if not per_part:
+        M = jnp.sum(M * mask_BxP.astype(M.dtype)[..., None, None], axis=1, keepdims=True)
+    score_GxBxP = jnp.einsum("gab,xpab->gxp", G, M)
+    score_GxBxP = jnp.where(ok_GxB[:, :, None], score_GxBxP, -jnp.inf)
+    gT = jnp.swapaxes(G[jnp.argmax(score_GxBxP, axis=0)], -1, -2)       # B x (P or 1) x 3 x 3
+    return gT @ R_BxPx3x3, jnp.einsum("bpij,bpj->bpi", jnp.broadcast_to(gT, R_BxPx3x3.shape), t_BxPx3)

@@ -30,8 +30,8 @@ RECIPE_MODEL = ModelConfig(encoder="fa", k=16, feat_dim=64, fa_channels=32, fa_w
 point encoder, an equivariant SVD rotation head whose translation is an equivariant vector, at
 512 points per part and widths 32/128 (the probe's candidate "more points at fewer channels"),
 without the paper's part correlation (on the probe it passes on only 4 vectors of each part's
-feature and halves the translation's progress; ``--set model.corr=True`` or
-``model.corr_residual=True`` bring it back). It trains on the pose losses alone, with the
+feature and halves the translation's progress; ``--set model.corr=True`` brings it back, with
+``model.corr_residual=True`` added to ``F_i`` rather than replacing it). It trains on the pose losses alone, with the
 translation distance term (:data:`RECIPE_LOSS`): the translation embedding (compared in the
 assembled frame), the adversarial loss and the reconstruction branch are switched on with
 ``--set model.te=True`` etc."""

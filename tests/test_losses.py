@@ -54,3 +54,94 @@ def test_adversarial_terms():
     s_fake, s_real = jnp.array([0.0, 0.5]), jnp.array([1.0, 0.0])
     assert float(losses.generator_adversarial_loss(s_fake)) == pytest.approx((1.0 + 0.5) / 2)
     assert float(losses.discriminator_adversarial_loss(s_fake, s_real)) == pytest.approx(0.25 + 0.5)
+
+
+def test_symmetry_turns_are_a_group_of_eight_rotations():
+    G = losses.SYMMETRY_TURNS
+    assert G.shape == (8, 3, 3)
+    np.testing.assert_array_equal(G[0], np.eye(3))
+    for a in G:
+        np.testing.assert_allclose(a @ a.T, np.eye(3), atol=1e-6)
+        assert np.linalg.det(a) == pytest.approx(1.0)
+    flat = {tuple(np.rint(a).astype(int).ravel()) for a in G}
+    assert len(flat) == 8
+    assert {tuple(np.rint(a @ b).astype(int).ravel()) for a in G for b in G} == flat  # closed
+
+
+def _symmetric_object(turn, seed=0, n=200):
+    """A random point cloud made symmetric under ``turn`` (both copies), split into two
+    parts by a tilted plane (neither part is symmetric by itself), with random GT poses."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(seed)
+    half = rng.normal(size=(n, 3)) * [0.5, 0.3, 0.2]
+    if turn is None:
+        obj = np.concatenate([half, half + [0.3, 0, 0]])
+    else:  # the orbit of the points under the turn's powers
+        copies, a = [half], turn
+        while not np.allclose(a, np.eye(3)):
+            copies.append(half @ a.T)
+            a = a @ turn
+        obj = np.concatenate(copies)
+    obj -= obj.mean(0) if turn is None else 0.0
+    side = obj @ np.array([0.3, 0.8, 0.5]) > 0.05
+    parts = [obj[side], obj[~side]]
+    R_gt = Rotation.random(2, random_state=seed).as_matrix().astype(np.float32)
+    t_gt = np.stack([p.mean(0) for p in parts]).astype(np.float32)
+    W = jnp.asarray(obj[None], jnp.float32)
+    return W, jnp.asarray(R_gt[None]), jnp.asarray(t_gt[None])
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5, 6])
+def test_best_symmetry_undoes_a_symmetric_turn_per_part(k):
+    turn = losses.SYMMETRY_TURNS[k].astype(np.float64)
+    W, R_gt, t_gt = _symmetric_object(turn, seed=k)
+    valid, mask = jnp.ones(W.shape[:2], bool), jnp.ones((1, 2), bool)
+    Gt = jnp.asarray(turn, jnp.float32)
+    # part 0 predicted in the turned (equally valid) pose, part 1 right
+    R = R_gt.at[0, 0].set(Gt @ R_gt[0, 0])
+    t = t_gt.at[0, 0].set(Gt @ t_gt[0, 0])
+    assert float(losses.rotation_loss(R, R_gt, mask)) > 0.7
+    R2, t2 = losses.best_symmetry(R, t, R_gt, t_gt, W, valid, mask, threshold=1e-6)
+    np.testing.assert_allclose(np.asarray(R2), np.asarray(R_gt), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(t2), np.asarray(t_gt), atol=1e-5)
+    # one turn per object: both parts turned is undone, one part turned is not (half the
+    # object would then be wrong either way)
+    Rb, tb = jnp.einsum("ij,bpjk->bpik", Gt, R_gt), jnp.einsum("ij,bpj->bpi", Gt, t_gt)
+    R3, t3 = losses.best_symmetry(Rb, tb, R_gt, t_gt, W, valid, mask, threshold=1e-6, per_part=False)
+    np.testing.assert_allclose(np.asarray(R3), np.asarray(R_gt), atol=1e-5)
+    R4, _ = losses.best_symmetry(R, t, R_gt, t_gt, W, valid, mask, threshold=1e-6, per_part=False)
+    assert float(losses.rotation_loss(R4, R_gt, mask)) > 0.7
+
+
+def test_best_symmetry_leaves_objects_without_the_symmetry_alone():
+    from scipy.spatial.transform import Rotation
+    turn = losses.SYMMETRY_TURNS[2].astype(np.float64)                       # half turn about z
+    W, R_gt, t_gt = _symmetric_object(None, seed=3)                          # not symmetric
+    valid, mask = jnp.ones(W.shape[:2], bool), jnp.ones((1, 2), bool)
+    Gt = jnp.asarray(turn, jnp.float32)
+    R, t = jnp.einsum("ij,bpjk->bpik", Gt, R_gt), jnp.einsum("ij,bpj->bpi", Gt, t_gt)
+    R2, t2 = losses.best_symmetry(R, t, R_gt, t_gt, W, valid, mask, threshold=1e-3)
+    np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(t2), np.asarray(t), atol=1e-6)
+    # a symmetric object turned by a rotation that is no candidate: unchanged as well
+    W, R_gt, t_gt = _symmetric_object(turn, seed=4)
+    Q = jnp.asarray(Rotation.from_rotvec([0.4, -0.7, 0.2]).as_matrix(), jnp.float32)
+    R = jnp.einsum("ij,bpjk->bpik", Q, R_gt)
+    R2, _ = losses.best_symmetry(R, t_gt, R_gt, t_gt, W, valid, mask, threshold=1e-6)
+    np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-6)
+
+
+def test_best_symmetry_ignores_padded_points_and_parts():
+    turn = losses.SYMMETRY_TURNS[2].astype(np.float64)
+    W, R_gt, t_gt = _symmetric_object(turn, seed=7)
+    Wp = jnp.concatenate([W, jnp.full((1, 50, 3), 3.0)], axis=1)            # padded points far away
+    valid = jnp.arange(Wp.shape[1])[None] < W.shape[1]
+    R_gt = jnp.concatenate([R_gt, jnp.eye(3)[None, None]], axis=1)           # a padded third part
+    t_gt = jnp.concatenate([t_gt, jnp.zeros((1, 1, 3))], axis=1)
+    mask = jnp.array([[True, True, False]])
+    Gt = jnp.asarray(turn, jnp.float32)
+    R, t = jnp.einsum("ij,bpjk->bpik", Gt, R_gt), jnp.einsum("ij,bpj->bpi", Gt, t_gt)
+    R2, _ = losses.best_symmetry(R, t, R_gt, t_gt, Wp, valid, mask, threshold=1e-6, per_part=False)
+    np.testing.assert_allclose(np.asarray(R2)[0, :2], np.asarray(R_gt)[0, :2], atol=1e-5)
+    R3, _ = losses.best_symmetry(R, t, R_gt, t_gt, Wp, jnp.ones_like(valid), mask, threshold=1e-6)
+    np.testing.assert_allclose(np.asarray(R3), np.asarray(R), atol=1e-6)   # with the padding counted: no symmetry

@@ -84,6 +84,9 @@ def test_residual_correlation_keeps_the_part_and_its_symmetries():
     H_i = fwd(_rotate_part(pts, 0, 2, Q), mask)["H"]
     assert _rel(H_i[0, 2], out["H"][0, 2] @ Q.T) <= 1e-5
     assert _rel(H_i[0, 0], out["H"][0, 0]) <= 1e-5 and _rel(H_i[0, 1], out["H"][0, 1]) <= 1e-5
+    # without the correlation there is nothing to add: an error, not a silent no-op
+    with pytest.raises(ValueError, match="corr_residual"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(cfg, corr=False))
 
 
 def _assembled(out, pts):
@@ -419,9 +422,10 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     pts = jnp.where(mask[..., None, None], pts, 0.0)  # padded slots are zeros, as the loader pads
     batch = {"points": pts, "mask": mask, "rot": jnp.broadcast_to(_rot(60), (2, 3, 3, 3)),
              "trans": jnp.zeros((2, 3, 3))}
-    grads = jax.grad(lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg)[0])(params)
+    grads = jax.jit(jax.grad(lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg)[0]))(params)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
     # the valid parts do not see what fills the padded slots
-    out = forward(params, pts, mask, cfg)
-    out2 = forward(params, jnp.where(mask[..., None, None], pts, 7.0), mask, cfg)
+    fwd = jax.jit(lambda x: forward(params, x, mask, cfg))
+    out = fwd(pts)
+    out2 = fwd(jnp.where(mask[..., None, None], pts, 7.0))
     np.testing.assert_allclose(np.asarray(out["rot"]), np.asarray(out2["rot"]), atol=1e-6)

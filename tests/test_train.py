@@ -51,6 +51,11 @@ def test_generator_and_discriminator_steps_touch_only_their_own_state(data):
     assert np.isfinite(float(dm["loss/disc"]))
 
 
+def _jit_loss(params, batch, key, cfg):
+    """``objective.generator_loss`` compiled once (op-by-op dispatch of the model is slow)."""
+    return jax.jit(lambda p, b, k: objective.generator_loss(p, b, k, cfg))(params, batch, key)
+
+
 def test_loss_terms_follow_switches_and_weights(data):
     """Distinct weights per term: the total must be exactly the weighted sum, and switching a
     module off (or a weight to 0) must drop its term."""
@@ -58,13 +63,13 @@ def test_loss_terms_follow_switches_and_weights(data):
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, te=False, adv=False),
                               loss=dataclasses.replace(cfg.loss, rot=0.7, trans=3.0, point=0.2, recon=0.0))
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    total, (terms, _) = objective.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg)
+    total, (terms, _) = _jit_loss(params, _batch(data), jax.random.PRNGKey(1), cfg)
     assert set(terms) == {"rot", "trans", "point"}
     expect = 0.7 * terms["rot"] + 3.0 * terms["trans"] + 0.2 * terms["point"]
     np.testing.assert_allclose(float(total), float(expect), rtol=1e-6)
     # the same parameters with other weights: the same terms, another total
     cfg2 = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, rot=1.0, trans=1.0, point=1.0))
-    total2, (terms2, _) = objective.generator_loss(params, _batch(data), jax.random.PRNGKey(1), cfg2)
+    total2, (terms2, _) = _jit_loss(params, _batch(data), jax.random.PRNGKey(1), cfg2)
     np.testing.assert_allclose(float(total2), float(sum(terms2.values())), rtol=1e-6)
     assert abs(float(total2) - float(total)) > 1e-3
 
@@ -105,7 +110,7 @@ def test_generator_loss_ignores_padding_and_part_order(data):
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     b = {k: np.asarray(v) for k, v in _batch(data).items()}
     key = jax.random.PRNGKey(1)
-    _, (ref, _) = objective.generator_loss(params, b, key, cfg)
+    _, (ref, _) = _jit_loss(params, b, key, cfg)
     B, P, N, _ = b["points"].shape
     pad = {"points": np.concatenate([b["points"], np.random.default_rng(0).normal(size=(B, 2, N, 3))], 1),
            "mask": np.concatenate([b["mask"], np.zeros((B, 2), bool)], 1),
@@ -115,7 +120,7 @@ def test_generator_loss_ignores_padding_and_part_order(data):
     permuted = {k: v[:, perm] for k, v in b.items()}
     for other in (pad, permuted):
         other = {k: jnp.asarray(v, jnp.float32 if k != "mask" else bool) for k, v in other.items()}
-        _, (terms, _) = objective.generator_loss(params, other, key, cfg)
+        _, (terms, _) = _jit_loss(params, other, key, cfg)
         for k in ref:
             np.testing.assert_allclose(float(terms[k]), float(ref[k]), rtol=2e-5, atol=1e-7, err_msg=k)
 
@@ -355,6 +360,36 @@ def test_best_azimuth_undoes_a_rotation_of_the_whole_object_about_z():
     _, (free_terms, _) = objective.generator_loss(params, {**b, "azimuth_free": jnp.ones(4, bool)},
                                                jax.random.PRNGKey(1), cfg)
     assert float(free_terms["rot"]) <= float(plain["rot"]) + 1e-6
+
+
+def test_symmetric_loss_modes_only_bring_the_poses_closer():
+    """With ``loss.symmetric`` the pose terms see the predictions turned to the closest
+    symmetric copy of the target: the chordal pose error ``|R - R_gt|^2 + |t - t_gt|^2``
+    can only go down (per part with "part", per object with "object"), and goes down here
+    (the bars are nearly symmetric under half turns, within the loose threshold used);
+    unknown modes are refused."""
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, te=False, adv=False, recon=False))
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    b = dict(_batch(bar_samples(4, seed=5)))
+    m = np.asarray(b["mask"], bool)
+
+    def chordal(aux):  # B x P
+        R, t = np.asarray(aux["rot"]), np.asarray(aux["trans"])
+        return (np.sum((R - np.asarray(b["rot"])) ** 2, axis=(-1, -2))
+                + np.sum((t - np.asarray(b["trans"])) ** 2, axis=-1)) * m
+
+    _, (_, plain) = objective.generator_loss(params, b, jax.random.PRNGKey(1), cfg)
+    for mode in ("part", "object"):
+        c = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, symmetric=mode, sym_threshold=0.05))
+        _, (_, aux) = objective.generator_loss(params, b, jax.random.PRNGKey(1), c)
+        before, after = chordal(plain), chordal(aux)
+        if mode == "part":
+            assert np.all(after <= before + 1e-5)
+        assert np.all(after.sum(1) <= before.sum(1) + 1e-5)
+        assert after.sum() < before.sum() - 1e-3
+    with pytest.raises(ValueError, match="unknown loss.symmetric"):
+        dataclasses.replace(cfg.loss, symmetric="yes")
 
 
 def test_batch_arrays_name_a_missing_key():

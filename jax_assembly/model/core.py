@@ -38,6 +38,9 @@ def init_params(key, config):
     cfg = model_config(config)
     if cfg.te_frame not in _TE_FRAMES:
         raise ValueError(f"unknown te_frame {cfg.te_frame!r}; expected one of {_TE_FRAMES}")
+    if cfg.corr_residual and not cfg.corr:
+        raise ValueError("model.corr_residual=True adds the part correlation to F_i, but model.corr is False "
+                         "(no correlation to add): set model.corr=True as well")
     ks = jax.random.split(key, 6)
     f = cfg.f
     gen = {"encoder": encoder_init(ks[0], cfg), "head": pose_head_init(ks[2], cfg)}

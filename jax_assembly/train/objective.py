@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import losses
-from ..config import Config
+from ..config import SYMMETRY_POINTS, Config
 from ..geometry import apply_pose
 from ..model import decode, discriminate, forward
 
@@ -59,6 +59,7 @@ def generator_loss(params, batch, key, config: Config):
     gt_pts = apply_pose(batch["rot"], batch["trans"], pts)
     n = pts.shape[2]
     k_te, k_adv = jax.random.split(key)
+    k_sym = jax.random.fold_in(key, 2)
     on = {"recon": mcfg.recon, "embed": mcfg.te, "adv": mcfg.adv}
     weights = {name: getattr(w, field) for name, (field, _) in GENERATOR_TERMS.items() if on.get(name, True)}
     weights = {name: v for name, v in weights.items() if v}
@@ -71,6 +72,10 @@ def generator_loss(params, batch, key, config: Config):
     R, t = out["rot"], out["trans"]
     if "azimuth_free" in batch:
         R, t = losses.best_azimuth(R, t, batch["rot"], batch["trans"], mask, batch["azimuth_free"])
+    if w.symmetric != "none":
+        idx, valid = subsample_valid(k_sym, mask, n, min(SYMMETRY_POINTS, pts.shape[1] * n))
+        R, t = losses.best_symmetry(R, t, batch["rot"], batch["trans"], take_points(gt_pts, idx), valid, mask,
+                                    w.sym_threshold, per_part=w.symmetric == "part")
     pred_pts = apply_pose(R, t, pts)
     aux = {"rot": R, "trans": t}
     if mcfg.adv:

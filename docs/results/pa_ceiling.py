@@ -1,0 +1,84 @@
+#!/usr/bin/env python3
+"""The part accuracy an oracle could reach on the synthetic mating test split under the
+paper's protocol, given that the canonical frame of a symmetric object cannot be told
+from its parts.
+
+A turn ``s`` about the object's centroid is *indistinguishable* when the GT-assembled whole
+object maps onto itself (chamfer of the 1024 GT points < 0.0025; the cut direction is drawn
+uniformly, so ``s`` applied to every part is an equally likely ground truth). Candidates:
+rotations about z by multiples of 10 degrees, with and without a half turn about x. An
+oracle that knows everything else and picks one of the indistinguishable turns scores part
+``i`` with probability ``|{s : chamfer(s x_i, x_i) < 0.01}| / |S|``: the metric only forgives
+the turns that leave that part (cut face included) where it was.
+
+    python docs/results/pa_ceiling.py docs/results/recipe/pa_ceiling.json
+"""
+import collections
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_assembly import presets
+from jax_assembly.geometry import apply_pose, chamfer_distance
+from jax_assembly.metrics import PA_THRESHOLD
+from jax_assembly.train.data import open_split
+
+WHOLE_THRESHOLD = 0.0025
+
+
+def turns():
+    out = []
+    for flip in (np.eye(3), np.diag([1.0, -1.0, -1.0])):
+        for a in np.deg2rad(np.arange(0, 360, 10)):
+            c, s = np.cos(a), np.sin(a)
+            out.append(flip @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]))
+    return jnp.asarray(np.stack(out), jnp.float32)
+
+
+S = turns()
+
+
+@jax.jit
+def per_sample(gt_BxPxNx3, mask_BxP):
+    W = gt_BxPxNx3.reshape(gt_BxPxNx3.shape[0], -1, 3)
+    valid = jnp.repeat(mask_BxP, gt_BxPxNx3.shape[2], axis=1)
+    whole = jax.lax.map(lambda g: chamfer_distance(W @ g.T, W, valid, valid), S) < WHOLE_THRESHOLD   # S x B
+    part = jax.lax.map(lambda g: chamfer_distance(gt_BxPxNx3 @ g.T, gt_BxPxNx3), S) < PA_THRESHOLD   # S x B x P
+    n_sym = whole.sum(0)
+    return jnp.sum(whole[:, :, None] & part, axis=0) / n_sym[:, None], n_sym
+
+
+def main(out, split="test"):
+    cfg = presets.get("mating")
+    ds = open_split(cfg.data, split, seed=12345)
+    ceil, nsym, cats = [], [], []
+    for b in ds.batches(16, 0, drop_last=False):
+        gt = apply_pose(jnp.asarray(b["rot"]), jnp.asarray(b["trans"]), jnp.asarray(b["points"]))
+        m = np.asarray(b["mask"], bool)
+        c, n = per_sample(gt, jnp.asarray(m))
+        c = np.asarray(c)
+        for j in range(len(m)):
+            ceil += list(c[j][m[j]])
+            cats += [b["category"][j]] * int(m[j].sum())
+            nsym.append((b["category"][j], int(n[j])))
+    ceil, cats = np.array(ceil), np.array(cats)
+    res = {"split": split, "parts": len(ceil), "whole_threshold": WHOLE_THRESHOLD, "pa_threshold": PA_THRESHOLD,
+           "candidate_turns": int(S.shape[0]), "oracle_pa": float(ceil.mean()), "by_category": {}}
+    by = collections.defaultdict(list)
+    for c, n in nsym:
+        by[c].append(n)
+    for c in sorted(set(cats)):
+        res["by_category"][c] = {"parts": int((cats == c).sum()), "oracle_pa": float(ceil[cats == c].mean()),
+                                 "median_indistinguishable_turns": float(np.median(by[c]))}
+    json.dump(res, open(out, "w"), indent=1)
+    print(f"oracle PA ({split}, {len(ceil)} parts): {100 * res['oracle_pa']:.1f} %")
+    for c, r in res["by_category"].items():
+        print(f"  {c:10s} {100 * r['oracle_pa']:5.1f} %  (median {r['median_indistinguishable_turns']:.0f} of "
+              f"{S.shape[0]} turns indistinguishable)")
+
+
+if __name__ == "__main__":
+    main(*(sys.argv[1:] or ["pa_ceiling.json"]))
