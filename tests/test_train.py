@@ -356,8 +356,8 @@ def test_best_azimuth_undoes_a_rotation_of_the_whole_object_about_z():
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, te=False, adv=False, recon=False))
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     b = dict(_batch(bar_samples(4, seed=5)))
-    _, (plain, _) = objective.generator_loss(params, b, jax.random.PRNGKey(1), cfg)
-    _, (free_terms, _) = objective.generator_loss(params, {**b, "azimuth_free": jnp.ones(4, bool)},
+    _, (plain, _) = _jit_loss(params, b, jax.random.PRNGKey(1), cfg)
+    _, (free_terms, _) = _jit_loss(params, {**b, "azimuth_free": jnp.ones(4, bool)},
                                                jax.random.PRNGKey(1), cfg)
     assert float(free_terms["rot"]) <= float(plain["rot"]) + 1e-6
 
@@ -379,10 +379,10 @@ def test_symmetric_loss_modes_only_bring_the_poses_closer():
         return (np.sum((R - np.asarray(b["rot"])) ** 2, axis=(-1, -2))
                 + np.sum((t - np.asarray(b["trans"])) ** 2, axis=-1)) * m
 
-    _, (_, plain) = objective.generator_loss(params, b, jax.random.PRNGKey(1), cfg)
+    _, (_, plain) = _jit_loss(params, b, jax.random.PRNGKey(1), cfg)
     for mode in ("part", "object"):
         c = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, symmetric=mode, sym_threshold=0.05))
-        _, (_, aux) = objective.generator_loss(params, b, jax.random.PRNGKey(1), c)
+        _, (_, aux) = _jit_loss(params, b, jax.random.PRNGKey(1), c)
         before, after = chordal(plain), chordal(aux)
         if mode == "part":
             assert np.all(after <= before + 1e-5)
