@@ -35,4 +35,5 @@ run baseline   configs/baseline.py:mating
 run plus_corr  configs/mating.py --set model.corr=True
 run plus_te    configs/mating.py --set model.te=True
 run plus_adv   configs/mating.py --set model.adv=True
+run plus_te_input configs/mating.py --set model.te=True --set model.te_frame=input
 echo "== queue done $(date -u +%FT%TZ)"
