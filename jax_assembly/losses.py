@@ -101,10 +101,9 @@ the same after a half turn about x (the symmetries a box, a table or a stool can
 canonical z-up frame); the identity first."""
 
 
-def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_BxP, threshold, per_part=True,
-                  turns_Gx3x3=None):
+def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_BxP, threshold, per_part=True):
     """The predicted poses turned by the inverse of the candidate turn ``g`` (about the
-    origin, the object's centroid; default :data:`SYMMETRY_TURNS`) that brings them closest
+    origin, the object's centroid; one of :data:`SYMMETRY_TURNS`) that brings them closest
     to the ground truth, among the turns that map the GT-assembled object onto itself:
     ``chamfer(g W, W) < threshold`` for the whole object's GT points ``W`` (``[B, M, 3]``,
     valid where ``valid_BxM``). Such a turn makes every part's target ``(g R_gt, g t_gt)`` an
@@ -116,16 +115,14 @@ def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_B
 
     "Closest" maximises ``tr(R^T g R_gt) + t . g t_gt`` (summed over the object's valid parts
     when ``per_part`` is False), the chordal distance as in :func:`best_azimuth`. The choice
-    carries no gradient. Returns ``(g^T R, g^T t)``.
+    (an index) carries no gradient. Returns ``(g^T R, g^T t)``.
     """
-    G = jnp.asarray(SYMMETRY_TURNS if turns_Gx3x3 is None else turns_Gx3x3, R_BxPx3x3.dtype)
-    W = jax.lax.stop_gradient(whole_BxMx3)
+    G = jnp.asarray(SYMMETRY_TURNS, R_BxPx3x3.dtype)
+    W = whole_BxMx3
     ok_GxB = jax.lax.map(lambda turn: g.chamfer_distance(W @ turn.T, W, valid_BxM, valid_BxM) < threshold, G)
     M = R_BxPx3x3 @ jnp.swapaxes(R_gt, -1, -2) + t_BxPx3[..., :, None] * t_gt[..., None, :]   # B x P x 3 x 3
-    M = jax.lax.stop_gradient(M)
     if not per_part:
         M = jnp.sum(M * mask_BxP.astype(M.dtype)[..., None, None], axis=1, keepdims=True)
-    score_GxBxP = jnp.einsum("gab,xpab->gxp", G, M)
-    score_GxBxP = jnp.where(ok_GxB[:, :, None], score_GxBxP, -jnp.inf)
+    score_GxBxP = jnp.where(ok_GxB[:, :, None], jnp.einsum("gab,xpab->gxp", G, M), -jnp.inf)
     gT = jnp.swapaxes(G[jnp.argmax(score_GxBxP, axis=0)], -1, -2)       # B x (P or 1) x 3 x 3
-    return gT @ R_BxPx3x3, jnp.einsum("bpij,bpj->bpi", jnp.broadcast_to(gT, R_BxPx3x3.shape), t_BxPx3)
+    return gT @ R_BxPx3x3, (gT @ t_BxPx3[..., None])[..., 0]

@@ -1,5 +1,6 @@
 """Losses, dual optimisers, train step, checkpoints and exact resume on a tiny config."""
 import dataclasses
+import functools
 import json
 import os
 import subprocess
@@ -51,9 +52,14 @@ def test_generator_and_discriminator_steps_touch_only_their_own_state(data):
     assert np.isfinite(float(dm["loss/disc"]))
 
 
+@functools.lru_cache(maxsize=None)
+def _compiled_loss(cfg):
+    return jax.jit(lambda p, b, k: objective.generator_loss(p, b, k, cfg))
+
+
 def _jit_loss(params, batch, key, cfg):
-    """``objective.generator_loss`` compiled once (op-by-op dispatch of the model is slow)."""
-    return jax.jit(lambda p, b, k: objective.generator_loss(p, b, k, cfg))(params, batch, key)
+    """``objective.generator_loss`` compiled once per config (op-by-op dispatch of the model is slow)."""
+    return _compiled_loss(cfg)(params, batch, key)
 
 
 def test_loss_terms_follow_switches_and_weights(data):

@@ -7,6 +7,8 @@
 import json
 import os
 
+from make_tables import train_record
+
 HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "recipe_table")
 ROWS = [
     ("recipe", "the recipe (`configs/mating.py`)"),
@@ -28,8 +30,8 @@ def main():
         if not os.path.exists(path):
             continue
         t = json.load(open(path))["table"]["overall"]
+        _, minutes = train_record(f"recipe_table/{name}")
         recs = [json.loads(line) for line in open(os.path.join(HERE, f"{name}.metrics.jsonl")) if line.strip()]
-        minutes = sum(r.get("time", 0.0) for r in recs if r["split"] == "train") / 60
         val = {r["step"]: 100 * r["pa"] for r in recs if r["split"] == "val"}
         vals = " / ".join(f"{val[s]:.1f}" for s in sorted(val))
         print(f"| {label} | {minutes:.0f} | {vals} | " + " | ".join(f"{t[c]:.2f}" for c in COLS) + " |")

@@ -5,7 +5,6 @@ category, on 400 training samples: the data behind loss.symmetric and its thresh
 
     python docs/results/symmetry_stats.py docs/results/recipe/symmetry_stats.json
 """
-import collections
 import json
 import sys
 
