@@ -44,6 +44,8 @@ class ModelConfig:
     corr_residual: bool = False      # H_i = F_i + correlation (keeps the part's own features)
     rot_head: str = "mlp"            # "mlp" (paper, not equivariant) | "vn" (Gram-Schmidt) | "vn_svd" (SVD)
     head_trans: str = "invariant"    # VN heads' translation: "invariant" (MLP) | "vector" (t = -R u, u equivariant) | "canonical" (MLP on R h)
+    trans_context: int = 0           # VN heads with head_trans="vector": >0 predicts this many vectors u_k, weighted
+                                     # by an MLP on the part's invariants and the other parts' mean (inter-part sizes)
     regressor_widths: Tuple[int, ...] = (512, 256)
     head_hidden: int = 128
     vn_head_channels: Tuple[int, ...] = (256, 64)
@@ -114,12 +116,16 @@ class LossConfig:
     symmetric: str = "none"          # "part" | "object": pose losses take the closest of the turns that map the
                                      # assembled object onto itself first, per part or per object (quarter
                                      # turns about z, flips; see jax_assembly.losses.best_symmetry); "none"
-    sym_threshold: float = 0.0025    # chamfer (at SYMMETRY_POINTS points) under which a turn maps the object
-                                     # onto itself
+    sym_tolerance: float = 1.25      # a turn maps the object onto itself when it moves the GT points (at
+                                     # SYMMETRY_POINTS) no more than this times resampling does
+                                     # (jax_assembly.losses.self_symmetric)
 
     def __post_init__(self):
         if self.symmetric not in SYMMETRIC_MODES:
             raise ValueError(f"unknown loss.symmetric {self.symmetric!r}; expected one of {SYMMETRIC_MODES}")
+        if self.sym_tolerance < 1.0:
+            raise ValueError(f"loss.sym_tolerance={self.sym_tolerance} < 1 would refuse the identity too: a turn "
+                             "qualifies when it moves the points no more than tolerance x resampling does")
 
 
 @dataclass(frozen=True)

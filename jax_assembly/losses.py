@@ -15,7 +15,7 @@ from . import geometry as g
 
 __all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
            "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth",
-           "SYMMETRY_TURNS", "best_symmetry"]
+           "SYMMETRY_TURNS", "SHARED_RADIUS", "shared_points", "self_symmetric", "best_symmetry"]
 
 
 def rotation_loss(R_BxPx3x3, R_gt, mask_BxP):
@@ -101,25 +101,66 @@ the same after a half turn about x (the symmetries a box, a table or a stool can
 canonical z-up frame); the identity first."""
 
 
-def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_BxP, threshold, per_part=True):
+SHARED_RADIUS = 2.0
+"""A point of one part with a point of another part closer than this many median
+nearest-neighbour spacings lies on their common cut face (see :func:`shared_points`)."""
+
+
+def shared_points(whole_BxMx3, valid_BxM, part_BxM):
+    """``[B, M]`` bool: the points of the assembled object that lie on a cut face, i.e. have a
+    point of another part within :data:`SHARED_RADIUS` times the cloud's median
+    nearest-neighbour distance. The cut is drawn at random, so these points are not part of
+    the object's own (symmetric or not) surface."""
+    d = g.pairwise_sq_dists(whole_BxMx3, whole_BxMx3)                     # B x M x M
+    pair = valid_BxM[:, :, None] & valid_BxM[:, None, :]
+    same = part_BxM[:, :, None] == part_BxM[:, None, :]
+    eye = jnp.eye(d.shape[-1], dtype=bool)[None]
+    nn = jnp.min(jnp.where(pair & ~eye, d, jnp.inf), axis=-1)           # own nearest neighbour
+    h2 = jnp.nanmedian(jnp.where(valid_BxM & jnp.isfinite(nn), nn, jnp.nan), axis=-1)
+    other = jnp.min(jnp.where(pair & ~same, d, jnp.inf), axis=-1)
+    return valid_BxM & (other < SHARED_RADIUS**2 * h2[:, None])
+
+
+def self_symmetric(turns_Gx3x3, whole_BxMx3, valid_BxM, tolerance, part_BxM=None):
+    """``[G, B]`` bool: which turns (about the origin) map each point cloud onto itself, as far
+    as its sampling can tell. The cloud's even and odd points are two samplings of the same
+    surface; a turn ``g`` qualifies when ``chamfer(g W_even, W_odd) <= tolerance *
+    chamfer(W_even, W_odd)``, i.e. when turning the object moves its points no further than
+    resampling them does. (An absolute chamfer threshold cannot work across objects: the
+    sampling floor grows with the surface area, from ~0.001 for a bottle to ~0.003 for a box
+    at 1024 points.) With ``part_BxM`` (each point's part index) the points on the cut faces
+    between parts (:func:`shared_points`) are left out first: a symmetric object's parts are
+    cut at random, so their cut faces do not share the object's symmetry. The identity always
+    qualifies."""
+    if part_BxM is not None:
+        valid_BxM = valid_BxM & ~shared_points(whole_BxMx3, valid_BxM, part_BxM)
+    a, b = whole_BxMx3[:, 0::2], whole_BxMx3[:, 1::2]
+    va, vb = valid_BxM[:, 0::2], valid_BxM[:, 1::2]
+    floor = g.chamfer_distance(a, b, va, vb)
+    turned = jax.lax.map(lambda turn: g.chamfer_distance(a @ turn.T, b, va, vb), jnp.asarray(turns_Gx3x3, a.dtype))
+    return turned <= tolerance * floor[None]
+
+
+def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_BxP, tolerance, per_part=True,
+                  part_BxM=None):
     """The predicted poses turned by the inverse of the candidate turn ``g`` (about the
     origin, the object's centroid; one of :data:`SYMMETRY_TURNS`) that brings them closest
-    to the ground truth, among the turns that map the GT-assembled object onto itself:
-    ``chamfer(g W, W) < threshold`` for the whole object's GT points ``W`` (``[B, M, 3]``,
-    valid where ``valid_BxM``). Such a turn makes every part's target ``(g R_gt, g t_gt)`` an
-    equally good answer that no network can tell from the true one (the cut of a symmetric
-    object is drawn in a uniformly random direction), so the pose losses stop asking for
-    one of them. The identity always qualifies; an object without such a symmetry keeps its
-    poses. ``per_part``: each part takes its own closest turn (a network whose parts see
-    nothing of each other); otherwise one turn per object.
+    to the ground truth, among the turns that map the GT-assembled object onto itself
+    (:func:`self_symmetric` with ``tolerance``, on the whole object's GT points ``W``
+    (``[B, M, 3]``, valid where ``valid_BxM``; ``part_BxM``, their parts, leaves the cut
+    faces out). Such a turn makes every part's target
+    ``(g R_gt, g t_gt)`` an equally good answer that no network can tell from the true one
+    (the cut of a symmetric object is drawn in a uniformly random direction), so the pose
+    losses stop asking for one of them. The identity always qualifies; an object without
+    such a symmetry keeps its poses. ``per_part``: each part takes its own closest turn (a
+    network whose parts see nothing of each other); otherwise one turn per object.
 
     "Closest" maximises ``tr(R^T g R_gt) + t . g t_gt`` (summed over the object's valid parts
     when ``per_part`` is False), the chordal distance as in :func:`best_azimuth`. The choice
     (an index) carries no gradient. Returns ``(g^T R, g^T t)``.
     """
     G = jnp.asarray(SYMMETRY_TURNS, R_BxPx3x3.dtype)
-    W = whole_BxMx3
-    ok_GxB = jax.lax.map(lambda turn: g.chamfer_distance(W @ turn.T, W, valid_BxM, valid_BxM) < threshold, G)
+    ok_GxB = self_symmetric(G, whole_BxMx3, valid_BxM, tolerance, part_BxM)
     M = R_BxPx3x3 @ jnp.swapaxes(R_gt, -1, -2) + t_BxPx3[..., :, None] * t_gt[..., None, :]   # B x P x 3 x 3
     if not per_part:
         M = jnp.sum(M * mask_BxP.astype(M.dtype)[..., None, None], axis=1, keepdims=True)

@@ -429,3 +429,68 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     out = fwd(pts)
     out2 = fwd(jnp.where(mask[..., None, None], pts, 7.0))
     np.testing.assert_allclose(np.asarray(out["rot"]), np.asarray(out2["rot"]), atol=1e-6)
+
+
+def _context_setup():
+    """The recipe's head with ``trans_context=4`` at tiny widths, its context MLP given random
+    (non-zero) output weights so that the context actually moves the translation."""
+    cfg = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
+                              head_trans="vector", trans_context=4, recon=False, adv=False, te=False)
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    mlp = params["gen"]["head"]["trans_weights"]
+    last = max(k for k in mlp if k.startswith("Dense"))
+    assert not np.any(np.asarray(mlp[last]["kernel"]))  # starts at the uniform weights 1 / K
+    mlp[last] = {k: 0.5 * jax.random.normal(jax.random.PRNGKey(7 + i), v.shape)
+                 for i, (k, v) in enumerate(mlp[last].items())}
+    return cfg, params, jax.jit(lambda pts, m: forward(params, pts, m, cfg))
+
+
+def _assembled(out, pts):
+    return jnp.einsum("bpij,bpnj->bpni", out["rot"], pts) + out["trans"][:, :, None, :]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_translation_context_keeps_the_assembly_invariant(seed):
+    """Every part moved by its own uniformly random rotation and shift: the assembled points
+    are unchanged (the context weights are invariant, the vectors equivariant)."""
+    cfg, params, fwd = _context_setup()
+    pts = _parts(20 + seed)
+    mask = jnp.array([[True, True, True], [True, True, False]])
+    out = fwd(pts, mask)
+    moved = pts
+    for b in range(2):
+        for p in range(3):
+            moved = _rotate_part(moved, b, p, _rot(10 * seed + 3 * b + p),
+                                 shift=0.3 * jax.random.normal(jax.random.PRNGKey(100 * seed + 3 * b + p), (3,)))
+    out_m = fwd(moved, mask)
+    m = np.asarray(mask)
+    assert _rel(_assembled(out_m, moved)[m], _assembled(out, pts)[m]) <= 1e-3
+
+
+def test_translation_context_reads_the_other_parts():
+    """With the context, a part's translation depends on the other parts' sizes (not on their
+    order, nor on what fills a padded slot); without it, it does not."""
+    cfg, params, fwd = _context_setup()
+    pts = _parts(30)
+    mask = jnp.array([[True, True, True], [True, True, False]])
+    out = fwd(pts, mask)
+    c = pts[:, 2].mean(1, keepdims=True)
+    bigger = pts.at[:, 2].set(c + 2.0 * (pts[:, 2] - c))
+    out_b = fwd(bigger, mask)
+    assert _rel(out_b["trans"][0, 0], out["trans"][0, 0]) > 1e-2          # part 2 of object 0 is real
+    assert _rel(out_b["rot"][0, 0], out["rot"][0, 0]) <= 1e-5              # rotations do not read the context
+    np.testing.assert_allclose(np.asarray(out_b["trans"][1, :2]), np.asarray(out["trans"][1, :2]), atol=1e-6)
+    swapped = fwd(pts[:, jnp.array([0, 2, 1])], jnp.ones((2, 3), bool))
+    full = fwd(pts, jnp.ones((2, 3), bool))
+    np.testing.assert_allclose(np.asarray(swapped["trans"][:, 0]), np.asarray(full["trans"][:, 0]), atol=1e-5)
+    plain = dataclasses.replace(cfg, trans_context=0)
+    pp = ja.init_params(jax.random.PRNGKey(0), plain)
+    f0 = jax.jit(lambda x: forward(pp, x, mask, plain))
+    np.testing.assert_allclose(np.asarray(f0(bigger)["trans"][0, 0]), np.asarray(f0(pts)["trans"][0, 0]), atol=1e-6)
+
+
+@pytest.mark.parametrize("change", [dict(head_trans="invariant"), dict(rot_head="mlp"), dict(trans_context=-1)])
+def test_translation_context_refuses_heads_it_cannot_weight(change):
+    cfg = dataclasses.replace(TINY, **{**dict(rot_head="vn_svd", head_trans="vector", trans_context=4), **change})
+    with pytest.raises(ValueError, match="trans_context"):
+        ja.init_params(jax.random.PRNGKey(0), cfg)

@@ -372,12 +372,12 @@ def test_symmetric_loss_modes_only_bring_the_poses_closer():
     """With ``loss.symmetric`` the pose terms see the predictions turned to the closest
     symmetric copy of the target: the chordal pose error ``|R - R_gt|^2 + |t - t_gt|^2``
     can only go down (per part with "part", per object with "object"), and goes down here
-    (the bars are nearly symmetric under half turns, within the loose threshold used);
-    unknown modes are refused."""
+    (the bars, 128 points a part, are symmetric under a half turn about z); unknown modes
+    and tolerances that would refuse the identity are refused."""
     cfg = tiny_config()
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, te=False, adv=False, recon=False))
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    b = dict(_batch(bar_samples(4, seed=5)))
+    b = dict(_batch(bar_samples(4, N=128, seed=5)))
     m = np.asarray(b["mask"], bool)
 
     def chordal(aux):  # B x P
@@ -387,15 +387,18 @@ def test_symmetric_loss_modes_only_bring_the_poses_closer():
 
     _, (_, plain) = _jit_loss(params, b, jax.random.PRNGKey(1), cfg)
     for mode in ("part", "object"):
-        c = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, symmetric=mode, sym_threshold=0.05))
+        c = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, symmetric=mode))
         _, (_, aux) = _jit_loss(params, b, jax.random.PRNGKey(1), c)
         before, after = chordal(plain), chordal(aux)
-        if mode == "part":
-            assert np.all(after <= before + 1e-5)
         assert np.all(after.sum(1) <= before.sum(1) + 1e-5)
-        assert after.sum() < before.sum() - 1e-3
+        if mode == "part":  # (one turn per object helps none of these random predictions:
+            # test_losses.py covers that mode on constructed poses)
+            assert np.all(after <= before + 1e-5)
+            assert after.sum() < before.sum() - 1e-3
     with pytest.raises(ValueError, match="unknown loss.symmetric"):
         dataclasses.replace(cfg.loss, symmetric="yes")
+    with pytest.raises(ValueError, match="sym_tolerance"):
+        dataclasses.replace(cfg.loss, sym_tolerance=0.9)
 
 
 def test_batch_arrays_name_a_missing_key():

@@ -4,7 +4,8 @@ paper's protocol, given that the canonical frame of a symmetric object cannot be
 from its parts.
 
 A turn ``s`` about the object's centroid is *indistinguishable* when the GT-assembled whole
-object maps onto itself (chamfer of the 1024 GT points < 0.0025; the cut direction is drawn
+object maps onto itself (:func:`jax_assembly.losses.self_symmetric` on its 1024 GT points:
+the turn moves them, cut faces left out, no more than 1.25 x resampling does; the cut direction is drawn
 uniformly, so ``s`` applied to every part is an equally likely ground truth). Candidates:
 rotations about z by multiples of 10 degrees, with and without a half turn about x. An
 oracle that knows everything else and picks one of the indistinguishable turns scores part
@@ -21,12 +22,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_assembly import presets
+from jax_assembly import losses, presets
+from jax_assembly.config import LossConfig
 from jax_assembly.geometry import apply_pose, chamfer_distance
 from jax_assembly.metrics import PA_THRESHOLD
 from jax_assembly.train.data import open_split
 
-WHOLE_THRESHOLD = 0.0025
+TOLERANCE = LossConfig().sym_tolerance
 
 
 def turns():
@@ -45,7 +47,8 @@ S = turns()
 def per_sample(gt_BxPxNx3, mask_BxP):
     W = gt_BxPxNx3.reshape(gt_BxPxNx3.shape[0], -1, 3)
     valid = jnp.repeat(mask_BxP, gt_BxPxNx3.shape[2], axis=1)
-    whole = jax.lax.map(lambda g: chamfer_distance(W @ g.T, W, valid, valid), S) < WHOLE_THRESHOLD   # S x B
+    pid = jnp.broadcast_to(jnp.repeat(jnp.arange(gt_BxPxNx3.shape[1]), gt_BxPxNx3.shape[2])[None], valid.shape)
+    whole = losses.self_symmetric(S, W, valid, TOLERANCE, pid)                                      # S x B
     part = jax.lax.map(lambda g: chamfer_distance(gt_BxPxNx3 @ g.T, gt_BxPxNx3), S) < PA_THRESHOLD   # S x B x P
     n_sym = whole.sum(0)
     return jnp.sum(whole[:, :, None] & part, axis=0) / n_sym[:, None], n_sym
@@ -65,7 +68,7 @@ def main(out, split="test"):
             cats += [b["category"][j]] * int(m[j].sum())
             nsym.append((b["category"][j], int(n[j])))
     ceil, cats = np.array(ceil), np.array(cats)
-    res = {"split": split, "parts": len(ceil), "whole_threshold": WHOLE_THRESHOLD, "pa_threshold": PA_THRESHOLD,
+    res = {"split": split, "parts": len(ceil), "whole_tolerance": TOLERANCE, "pa_threshold": PA_THRESHOLD,
            "candidate_turns": int(S.shape[0]), "oracle_pa": float(ceil.mean()), "by_category": {}}
     by = collections.defaultdict(list)
     for c, n in nsym:

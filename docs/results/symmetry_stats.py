@@ -1,7 +1,10 @@
 #!/usr/bin/env python3
 """How often each candidate turn of jax_assembly.losses.SYMMETRY_TURNS maps a synthetic
 mating object (the GT-assembled whole, 1024 points) or each of its parts onto itself, by
-category, on 400 training samples: the data behind loss.symmetric and its threshold.
+category, on 400 training samples: the data behind loss.symmetric and its tolerance. The
+whole object is scored as :func:`jax_assembly.losses.self_symmetric` does (the chamfer of the
+turned even points to the odd ones, over that of the even to the odd points: 1 = no further
+than resampling; the cut faces left out), each part by its plain turned chamfer (what the PA threshold 0.01 sees).
 
     python docs/results/symmetry_stats.py docs/results/recipe/symmetry_stats.json
 """
@@ -17,6 +20,7 @@ from jax_assembly.geometry import apply_pose, chamfer_distance
 from jax_assembly.train.data import open_split
 
 THRESHOLDS = (0.0025, 0.005, 0.01)
+TOLERANCES = (1.1, 1.25, 1.5)
 G = jnp.asarray(losses.SYMMETRY_TURNS)
 NAMES = ["id", "z90", "z180", "z270", "x180", "x180.z90", "x180.z180", "x180.z270"]
 
@@ -24,7 +28,11 @@ NAMES = ["id", "z90", "z180", "z270", "x180", "x180.z90", "x180.z180", "x180.z27
 @jax.jit
 def turned_chamfer(gt_BxPxNx3):
     W = gt_BxPxNx3.reshape(gt_BxPxNx3.shape[0], -1, 3)
-    whole = jax.lax.map(lambda g: chamfer_distance(W @ g.T, W), G)                       # G x B
+    pid = jnp.broadcast_to(jnp.repeat(jnp.arange(gt_BxPxNx3.shape[1]), gt_BxPxNx3.shape[2])[None], W.shape[:2])
+    keep = ~losses.shared_points(W, jnp.ones(W.shape[:2], bool), pid)                 # cut faces left out
+    a, b, va, vb = W[:, 0::2], W[:, 1::2], keep[:, 0::2], keep[:, 1::2]
+    whole = (jax.lax.map(lambda g: chamfer_distance(a @ g.T, b, va, vb), G)
+             / chamfer_distance(a, b, va, vb)[None])                                  # G x B
     part = jax.lax.map(lambda g: chamfer_distance(gt_BxPxNx3 @ g.T, gt_BxPxNx3), G)      # G x B x P
     return whole, part
 
@@ -47,15 +55,15 @@ def main(out):
         sel = cats == c
         res["by_category"][c] = {
             "n": int(sel.sum()),
-            "whole_median_chamfer": np.median(whole_cd[sel], 0).round(5).tolist(),
+            "whole_median_ratio": np.median(whole_cd[sel], 0).round(3).tolist(),
             "part_median_chamfer": np.median(part_cd[sel], 0).round(5).tolist(),
-            **{f"whole_accepted@{t}": (whole_cd[sel] < t).mean(0).round(3).tolist() for t in THRESHOLDS},
+            **{f"whole_accepted@{t}": (whole_cd[sel] <= t).mean(0).round(3).tolist() for t in TOLERANCES},
             **{f"part_accepted@{t}": (part_cd[sel] < t).mean(0).round(3).tolist() for t in THRESHOLDS},
-            "whole_any_turn@0.0025": float(((whole_cd[sel][:, 1:] < 0.0025).any(1)).mean()),
+            "whole_any_turn@1.25": float(((whole_cd[sel][:, 1:] <= 1.25).any(1)).mean()),
         }
     json.dump(res, open(out, "w"), indent=1)
     for c, r in res["by_category"].items():
-        print(f"{c:10s} n={r['n']:3d} whole@0.0025 {r['whole_accepted@0.0025']}  part@0.01 {r['part_accepted@0.01']}")
+        print(f"{c:10s} n={r['n']:3d} whole@1.25 {r['whole_accepted@1.25']}  part@0.01 {r['part_accepted@0.01']}")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from .correlation import correlate, g_proj_init
 from .encoder import encoder_apply, encoder_init
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
 
-__all__ = ["model_config", "init_params", "forward", "assemble", "decode", "encode_whole",
+__all__ = ["model_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
            "discriminate", "count_params", "validate_inputs"]
 
 _TE_FRAMES = ("input", "assembled")
@@ -38,6 +38,12 @@ def init_params(key, config):
     cfg = model_config(config)
     if cfg.te_frame not in _TE_FRAMES:
         raise ValueError(f"unknown te_frame {cfg.te_frame!r}; expected one of {_TE_FRAMES}")
+    if cfg.trans_context and (cfg.rot_head not in ("vn", "vn_svd") or cfg.head_trans != "vector"):
+        raise ValueError(f"model.trans_context={cfg.trans_context} weights the equivariant translation vectors of a "
+                         f"VN head: it needs rot_head='vn' or 'vn_svd' and head_trans='vector' (got rot_head="
+                         f"{cfg.rot_head!r}, head_trans={cfg.head_trans!r})")
+    if cfg.trans_context < 0:
+        raise ValueError(f"model.trans_context must be >= 0, got {cfg.trans_context}")
     if cfg.corr_residual and not cfg.corr:
         raise ValueError("model.corr_residual=True adds the part correlation to F_i, but model.corr is False "
                          "(no correlation to add): set model.corr=True as well")
@@ -104,6 +110,17 @@ def placeholder_part(n: int):
     return jnp.asarray(pts - pts.mean(0), jnp.float32)
 
 
+def translation_context(inv_BxPxfx3, mask_BxP):
+    """``ctx [B, P, 2 f 3]``: each part's invariants next to the mean of the other valid parts'
+    (its own again when it is alone); padded parts contribute nothing. Invariant, and
+    unchanged by the order of the other parts."""
+    s = inv_BxPxfx3.reshape(inv_BxPxfx3.shape[:2] + (-1,))
+    m = mask_BxP.astype(s.dtype)[..., None]
+    n = jnp.sum(m, axis=1, keepdims=True)
+    others = jnp.where(n > 1, (jnp.sum(s * m, axis=1, keepdims=True) - s * m) / jnp.maximum(n - 1, 1), s)
+    return jnp.concatenate([s, others], axis=-1)
+
+
 def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     """Full forward pass. Returns a dict with
 
@@ -138,7 +155,7 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
         # the residual form adds them to F_i itself
         C = correlate(gen["g_proj"], F, inv, mask)
         H = F + C if cfg.corr_residual else C
-    R, t_c = pose_head_apply(gen["head"], H, cfg)
+    R, t_c = pose_head_apply(gen["head"], H, cfg, translation_context(inv, mask) if cfg.trans_context else None)
     # the heads pose the centred part: R (x - c) + t_c = R x + (t_c - R c)
     trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)

@@ -51,12 +51,15 @@ class MLPPoseHead(nn.Module):
         return geometry.rotation_6d_to_matrix(r6), t
 
 
-def vn_head_init(key, f, channels, hidden, n_vectors=2, trans="invariant"):
+def vn_head_init(key, f, channels, hidden, n_vectors=2, trans="invariant", context=0):
     """Exactly equivariant head: VN blocks ``f -> channels...``, ``n_vectors`` output
     vectors for the rotation (2: Gram-Schmidt, 3: nearest rotation by SVD), and for the
     translation a learned frame giving invariant features for an MLP
     (``trans="invariant"``), one more output vector (``trans="vector"``), or an MLP on the
-    features turned into the predicted assembled frame (``trans="canonical"``)."""
+    features turned into the predicted assembled frame (``trans="canonical"``). With
+    ``trans="vector"`` and ``context = K > 0`` the translation is ``K`` output vectors
+    weighted by an MLP on invariants of the part and of the other parts (``f * 3 * 2``
+    inputs, see :func:`vn_head_apply`)."""
     if trans not in VN_HEAD_TRANS:
         raise ValueError(f"unknown translation mode {trans!r}; expected one of {VN_HEAD_TRANS}")
     keys = jax.random.split(key, len(channels) + 3)
@@ -65,7 +68,16 @@ def vn_head_init(key, f, channels, hidden, n_vectors=2, trans="invariant"):
         blocks.append(vn.block_init(keys[i], c_in, c))
         c_in = c
     p = {"blocks": blocks, "rot": vn.linear_init(keys[-3], c_in, n_vectors)}
-    if trans == "vector":
+    if context and trans != "vector":
+        raise ValueError(f"an inter-part translation context needs head_trans='vector', got {trans!r}")
+    if trans == "vector" and context:
+        p["trans_vec"] = vn.linear_init(keys[-2], c_in, context)
+        mlp = MLP((hidden,), context).init(keys[-1], jnp.zeros((2 * f * 3,)))["params"]
+        last = max(k for k in mlp if k.startswith("Dense"))
+        # zero output layer: the weights start at 1 / K, the plain vector head's translation
+        mlp[last] = jax.tree_util.tree_map(jnp.zeros_like, mlp[last])
+        p["trans_weights"] = mlp
+    elif trans == "vector":
         p["trans_vec"] = vn.linear_init(keys[-2], c_in, 1)
     elif trans == "canonical":
         p["trans_canonical"] = MLP((hidden,), 3).init(keys[-1], jnp.zeros((c_in * 3,)))["params"]
@@ -78,7 +90,7 @@ def vn_head_init(key, f, channels, hidden, n_vectors=2, trans="invariant"):
 VN_HEAD_TRANS = ("invariant", "vector", "canonical")
 
 
-def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms"):
+def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms", ctx_c=None):
     """One part: ``R`` with ``R(H @ Q.T) == R(H) @ Q.T`` and ``t`` invariant.
 
     The predicted vectors rotate with the part (``v -> Q v``). Two vectors give a frame
@@ -95,6 +107,12 @@ def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms"):
     predicts ``t`` there, so its size and direction are free parameters of a plain MLP
     rather than a combination of normalised VN vectors; otherwise an MLP on invariant
     features of a learned frame predicts ``t`` directly.
+
+    With a ``trans_weights`` MLP (``model.trans_context = K``), ``u = sum_k w_k u_k`` over
+    ``K`` equivariant vectors, with invariant weights ``w = 1/K + MLP(ctx_c)`` read from
+    ``ctx_c``: the part's own invariants and the mean of the other parts' (built by
+    :func:`jax_assembly.model.forward`). A part alone cannot know how large the rest of the
+    object is, which sets how far its centroid lies from the object's; the weights can.
     """
     h = H_fx3
     for p in params["blocks"]:
@@ -104,6 +122,13 @@ def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms"):
         R = jnp.swapaxes(geometry.gram_schmidt(v[0], v[1]), -1, -2)
     else:
         R = geometry.nearest_rotation(v)                         # = nearest_rotation(B).T
+    if "trans_weights" in params:
+        if ctx_c is None:
+            raise ValueError("this head has an inter-part translation context: pass ctx_c")
+        u = vn.linear_apply(params["trans_vec"], h)                      # K x 3
+        K = u.shape[0]
+        w = 1.0 / K + MLP((hidden,), K).apply({"params": params["trans_weights"]}, ctx_c)
+        return R, -R @ (w @ u)
     if "trans_vec" in params:
         t = -R @ vn.linear_apply(params["trans_vec"], h)[0]
         return R, t
@@ -117,9 +142,9 @@ def vn_head_apply(params, H_fx3, hidden, norm_mode="layer_rms"):
     return R, t
 
 
-def _leading_vmap(fn, n_lead):
+def _leading_vmap(fn, n_lead, n_args=1):
     for _ in range(n_lead):
-        fn = jax.vmap(fn, in_axes=(None, 0))
+        fn = jax.vmap(fn, in_axes=(None,) + (0,) * n_args)
     return fn
 
 
@@ -127,19 +152,23 @@ def _mlp_init(key, cfg):
     return MLPPoseHead(tuple(cfg.regressor_widths), cfg.head_hidden).init(key, jnp.zeros((cfg.f, 3)))["params"]
 
 
-def _mlp_apply(params, H_xfx3, cfg):
+def _mlp_apply(params, H_xfx3, cfg, ctx_xc=None):
     return MLPPoseHead(tuple(cfg.regressor_widths), cfg.head_hidden).apply({"params": params}, H_xfx3)
 
 
 def _vn_init(n_vectors):
     def init(key, cfg):
-        return vn_head_init(key, cfg.f, tuple(cfg.vn_head_channels), cfg.head_hidden, n_vectors, cfg.head_trans)
+        return vn_head_init(key, cfg.f, tuple(cfg.vn_head_channels), cfg.head_hidden, n_vectors, cfg.head_trans,
+                            cfg.trans_context)
     return init
 
 
-def _vn_apply(params, H_xfx3, cfg):
-    one = lambda p, h: vn_head_apply(p, h, cfg.head_hidden, cfg.head_norm)
-    return _leading_vmap(one, H_xfx3.ndim - 2)(params, H_xfx3)
+def _vn_apply(params, H_xfx3, cfg, ctx_xc=None):
+    if ctx_xc is None:
+        one = lambda p, h: vn_head_apply(p, h, cfg.head_hidden, cfg.head_norm)
+        return _leading_vmap(one, H_xfx3.ndim - 2)(params, H_xfx3)
+    one = lambda p, h, c: vn_head_apply(p, h, cfg.head_hidden, cfg.head_norm, c)
+    return _leading_vmap(one, H_xfx3.ndim - 2, 2)(params, H_xfx3, ctx_xc)
 
 
 POSE_HEADS = {
@@ -147,8 +176,8 @@ POSE_HEADS = {
     "vn": (_vn_init(2), _vn_apply),          # equivariant, Gram-Schmidt of two vectors
     "vn_svd": (_vn_init(3), _vn_apply),      # equivariant, nearest rotation to three vectors
 }
-"""Rotation heads by ``model.rot_head``: ``(init(key, cfg), apply(params, H_...xfx3, cfg) -> (R, t))``;
-``apply`` maps over any leading axes of ``H``."""
+"""Rotation heads by ``model.rot_head``: ``(init(key, cfg), apply(params, H_...xfx3, cfg, ctx=None) -> (R, t))``;
+``apply`` maps over any leading axes of ``H`` (and of the translation context ``ctx``)."""
 
 
 def _head(cfg):
@@ -164,9 +193,10 @@ def pose_head_init(key, cfg):
     return _head(cfg)[0](key, cfg)
 
 
-def pose_head_apply(params, H_xfx3, cfg):
-    """``(R [..., 3, 3], t [..., 3])`` of the centred parts from their features ``H [..., f, 3]``."""
-    return _head(cfg)[1](params, H_xfx3, cfg)
+def pose_head_apply(params, H_xfx3, cfg, ctx_xc=None):
+    """``(R [..., 3, 3], t [..., 3])`` of the centred parts from their features ``H [..., f, 3]``
+    (and, with ``model.trans_context``, the invariant context ``ctx [..., 2 f 3]``)."""
+    return _head(cfg)[1](params, H_xfx3, cfg, ctx_xc)
 
 
 class Decoder(nn.Module):

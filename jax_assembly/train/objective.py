@@ -75,7 +75,7 @@ def generator_loss(params, batch, key, config: Config):
     if w.symmetric != "none":
         idx, valid = subsample_valid(k_sym, mask, n, min(SYMMETRY_POINTS, pts.shape[1] * n))
         R, t = losses.best_symmetry(R, t, batch["rot"], batch["trans"], take_points(gt_pts, idx), valid, mask,
-                                    w.sym_threshold, per_part=w.symmetric == "part")
+                                    w.sym_tolerance, per_part=w.symmetric == "part", part_BxM=idx // n)
     pred_pts = apply_pose(R, t, pts)
     aux = {"rot": R, "trans": t}
     if mcfg.adv:
