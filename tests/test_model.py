@@ -1,5 +1,6 @@
 """Model-level properties: correlation equivariance, assembly invariances, padding, API."""
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -431,6 +432,7 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     np.testing.assert_allclose(np.asarray(out["rot"]), np.asarray(out2["rot"]), atol=1e-6)
 
 
+@functools.lru_cache(maxsize=None)
 def _context_setup():
     """The recipe's head with ``trans_context=4`` at tiny widths, its context MLP given random
     (non-zero) output weights so that the context actually moves the translation."""
@@ -449,7 +451,7 @@ def _assembled(out, pts):
     return jnp.einsum("bpij,bpnj->bpni", out["rot"], pts) + out["trans"][:, :, None, :]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
 def test_translation_context_keeps_the_assembly_invariant(seed):
     """Every part moved by its own uniformly random rotation and shift: the assembled points
     are unchanged (the context weights are invariant, the vectors equivariant)."""

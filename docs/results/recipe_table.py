@@ -12,12 +12,15 @@ from make_tables import train_record
 HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "recipe_table")
 ROWS = [
     ("recipe", "the recipe (`configs/mating.py`)"),
-    ("sym_part", "recipe, `loss.symmetric=part`"),
+    ("sym_part", "recipe, `loss.symmetric=part` (first, absolute symmetry threshold)"),
+    ("sym_part_rel", "recipe, `loss.symmetric=part` (symmetry relative to resampling, cut faces out)"),
     ("baseline", "non-equivariant baseline (`configs/baseline.py:mating`, raw coordinates)"),
     ("plus_corr", "recipe + part correlation (`model.corr=True`)"),
     ("plus_te", "recipe + translation embedding, assembled frame (`model.te=True`)"),
     ("plus_te_input", "recipe + translation embedding, input frames (`model.te_frame=input`)"),
     ("plus_adv", "recipe + adversarial loss (`model.adv=True`)"),
+    ("plus_corr_res", "recipe + part correlation added to `F_i` (`model.corr_residual=True`)"),
+    ("trans_ctx", "recipe + inter-part translation context (`model.trans_context=4`)"),
 ]
 COLS = ["PA %", "GD rad", "RMSE(T) x1e-2", "CD x1e-3", "PA* %", "GD* rad"]
 

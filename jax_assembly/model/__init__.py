@@ -1,4 +1,4 @@
 """The SE(3)-equivariant assembly network (encoder, correlation, heads, decoder, discriminator)."""
 from .core import (assemble, count_params, decode, discriminate, encode_parts, encode_whole,  # noqa: F401
-                   forward, init_params, model_config)
+                   forward, init_params, model_config, translation_context)
 from .correlation import correlate, dense_G  # noqa: F401
