@@ -15,7 +15,7 @@ from . import geometry as g
 
 __all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
            "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth",
-           "SYMMETRY_TURNS", "SHARED_RADIUS", "shared_points", "self_symmetric", "best_symmetry"]
+           "SYMMETRY_TURNS", "SHARED_RADIUS", "shared_points", "turn_ratios", "self_symmetric", "best_symmetry"]
 
 
 def rotation_loss(R_BxPx3x3, R_gt, mask_BxP):
@@ -121,24 +121,30 @@ def shared_points(whole_BxMx3, valid_BxM, part_BxM):
     return valid_BxM & (other < SHARED_RADIUS**2 * h2[:, None])
 
 
-def self_symmetric(turns_Gx3x3, whole_BxMx3, valid_BxM, tolerance, part_BxM=None):
-    """``[G, B]`` bool: which turns (about the origin) map each point cloud onto itself, as far
-    as its sampling can tell. The cloud's even and odd points are two samplings of the same
-    surface; a turn ``g`` qualifies when ``chamfer(g W_even, W_odd) <= tolerance *
-    chamfer(W_even, W_odd)``, i.e. when turning the object moves its points no further than
-    resampling them does. (An absolute chamfer threshold cannot work across objects: the
-    sampling floor grows with the surface area, from ~0.001 for a bottle to ~0.003 for a box
-    at 1024 points.) With ``part_BxM`` (each point's part index) the points on the cut faces
-    between parts (:func:`shared_points`) are left out first: a symmetric object's parts are
-    cut at random, so their cut faces do not share the object's symmetry. The identity always
-    qualifies."""
+def turn_ratios(turns_Gx3x3, whole_BxMx3, valid_BxM, part_BxM=None):
+    """``[G, B]``: how far each turn (about the origin) moves each point cloud, in units of
+    its own sampling floor. The cloud's even and odd points are two samplings of the same
+    surface; the ratio is ``chamfer(g W_even, W_odd) / chamfer(W_even, W_odd)``, about 1 for
+    a turn that maps the object onto itself and 1 for the identity. With ``part_BxM`` (each
+    point's part index) the points on the cut faces between parts (:func:`shared_points`)
+    are left out first: a symmetric object's parts are cut at random, so their cut faces do
+    not share the object's symmetry."""
     if part_BxM is not None:
         valid_BxM = valid_BxM & ~shared_points(whole_BxMx3, valid_BxM, part_BxM)
     a, b = whole_BxMx3[:, 0::2], whole_BxMx3[:, 1::2]
     va, vb = valid_BxM[:, 0::2], valid_BxM[:, 1::2]
     floor = g.chamfer_distance(a, b, va, vb)
     turned = jax.lax.map(lambda turn: g.chamfer_distance(a @ turn.T, b, va, vb), jnp.asarray(turns_Gx3x3, a.dtype))
-    return turned <= tolerance * floor[None]
+    return turned / jnp.maximum(floor, jnp.finfo(a.dtype).tiny)[None]
+
+
+def self_symmetric(turns_Gx3x3, whole_BxMx3, valid_BxM, tolerance, part_BxM=None):
+    """``[G, B]`` bool: which turns map each point cloud onto itself, as far as its sampling
+    can tell: :func:`turn_ratios` ``<= tolerance``, i.e. turning the object moves its points
+    no further than resampling them does. (An absolute chamfer threshold cannot work across
+    objects: the sampling floor grows with the surface area, from ~0.001 for a bottle to
+    ~0.003 for a box at 1024 points.) The identity always qualifies."""
+    return turn_ratios(turns_Gx3x3, whole_BxMx3, valid_BxM, part_BxM) <= tolerance
 
 
 def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_BxP, tolerance, per_part=True,

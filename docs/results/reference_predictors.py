@@ -44,17 +44,15 @@ def score(key, points, mask, rot_gt, trans_gt):
 def main(preset="fracture", out=None, split="test"):
     cfg = presets.get(preset)
     ds = open_split(cfg.data, split, seed=12345)
-    sums, count = {}, 0
+    values, count = {}, 0
     key = jax.random.PRNGKey(0)
     for i, b in enumerate(ds.batches(16, 0, drop_last=False)):
         res = score(jax.random.fold_in(key, i), *(jnp.asarray(b[k]) for k in ("points", "mask", "rot", "trans")))
-        n = len(b["mask"])
         for name, m in res.items():
             for k in SHOWN:
-                v = np.asarray(m[k])[:n]
-                sums.setdefault(name, {}).setdefault(k, []).extend(v.tolist())
-        count += n
-    table = {name: {k: float(np.nanmean(v)) for k, v in ms.items()} for name, ms in sums.items()}
+                values.setdefault(name, {}).setdefault(k, []).extend(np.asarray(m[k]).tolist())
+        count += len(b["mask"])
+    table = {name: {k: float(np.nanmean(v)) for k, v in ms.items()} for name, ms in values.items()}
     result = {"preset": preset, "split": split, "objects": count, "metrics": table}
     print(f"{preset} {split} ({count} objects)")
     print(f"{'predictor':18s} " + " ".join(f"{k:>15s}" for k in SHOWN))

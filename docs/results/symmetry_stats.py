@@ -2,9 +2,9 @@
 """How often each candidate turn of jax_assembly.losses.SYMMETRY_TURNS maps a synthetic
 mating object (the GT-assembled whole, 1024 points) or each of its parts onto itself, by
 category, on 400 training samples: the data behind loss.symmetric and its tolerance. The
-whole object is scored as :func:`jax_assembly.losses.self_symmetric` does (the chamfer of the
-turned even points to the odd ones, over that of the even to the odd points: 1 = no further
-than resampling; the cut faces left out), each part by its plain turned chamfer (what the PA threshold 0.01 sees).
+whole object is scored by :func:`jax_assembly.losses.turn_ratios`, what
+:func:`~jax_assembly.losses.self_symmetric` compares with the tolerance (1 = no further than
+resampling; the cut faces left out), each part by its plain turned chamfer (what the PA threshold 0.01 sees).
 
     python docs/results/symmetry_stats.py docs/results/recipe/symmetry_stats.json
 """
@@ -29,10 +29,7 @@ NAMES = ["id", "z90", "z180", "z270", "x180", "x180.z90", "x180.z180", "x180.z27
 def turned_chamfer(gt_BxPxNx3):
     W = gt_BxPxNx3.reshape(gt_BxPxNx3.shape[0], -1, 3)
     pid = jnp.broadcast_to(jnp.repeat(jnp.arange(gt_BxPxNx3.shape[1]), gt_BxPxNx3.shape[2])[None], W.shape[:2])
-    keep = ~losses.shared_points(W, jnp.ones(W.shape[:2], bool), pid)                 # cut faces left out
-    a, b, va, vb = W[:, 0::2], W[:, 1::2], keep[:, 0::2], keep[:, 1::2]
-    whole = (jax.lax.map(lambda g: chamfer_distance(a @ g.T, b, va, vb), G)
-             / chamfer_distance(a, b, va, vb)[None])                                  # G x B
+    whole = losses.turn_ratios(G, W, jnp.ones(W.shape[:2], bool), pid)                # G x B, cut faces left out
     part = jax.lax.map(lambda g: chamfer_distance(gt_BxPxNx3 @ g.T, gt_BxPxNx3), G)      # G x B x P
     return whole, part
 

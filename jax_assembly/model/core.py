@@ -9,7 +9,7 @@ import numpy as np
 
 from .._jit import jit
 from ..config import Config, ModelConfig
-from .correlation import correlate, g_proj_init
+from .correlation import correlate, g_proj_init, mean_of_other_parts
 from .encoder import encoder_apply, encoder_init
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
 
@@ -115,10 +115,7 @@ def translation_context(inv_BxPxfx3, mask_BxP):
     (its own again when it is alone); padded parts contribute nothing. Invariant, and
     unchanged by the order of the other parts."""
     s = inv_BxPxfx3.reshape(inv_BxPxfx3.shape[:2] + (-1,))
-    m = mask_BxP.astype(s.dtype)[..., None]
-    n = jnp.sum(m, axis=1, keepdims=True)
-    others = jnp.where(n > 1, (jnp.sum(s * m, axis=1, keepdims=True) - s * m) / jnp.maximum(n - 1, 1), s)
-    return jnp.concatenate([s, others], axis=-1)
+    return jnp.concatenate([s, mean_of_other_parts(s, mask_BxP)], axis=-1)
 
 
 def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["g_proj_init", "correlate", "dense_G"]
+__all__ = ["g_proj_init", "mean_of_other_parts", "correlate", "dense_G"]
 
 
 def g_proj_init(key, f):
@@ -37,6 +37,15 @@ def dense_G(params, inv_xfx3):
     return A @ B
 
 
+def mean_of_other_parts(x_BxPx, mask_BxP):
+    """For every part, the mean of ``x`` over the *other* valid parts of its object (any
+    trailing shape); a part alone gets its own ``x`` back. Padded parts contribute nothing."""
+    m = mask_BxP.astype(x_BxPx.dtype).reshape(mask_BxP.shape + (1,) * (x_BxPx.ndim - 2))
+    n = jnp.sum(m, axis=1, keepdims=True)
+    total = jnp.sum(x_BxPx * m, axis=1, keepdims=True)
+    return jnp.where(n > 1, (total - x_BxPx * m) / jnp.maximum(n - 1, 1), x_BxPx)
+
+
 def correlate(params, F_BxPxfx3, inv_BxPxfx3, mask_BxP):
     """``H_BxPxfx3``: each part's equivariant feature correlated with the other valid parts.
 
@@ -45,9 +54,6 @@ def correlate(params, F_BxPxfx3, inv_BxPxfx3, mask_BxP):
     back to ``G_i F_i`` (no division by zero, still equivariant).
     """
     A, B = _factors(params, inv_BxPxfx3)
-    m = mask_BxP.astype(A.dtype)[..., None, None]
-    total = jnp.sum(A * m, axis=1, keepdims=True)                        # B x 1 x f x 4
-    n = jnp.sum(mask_BxP, axis=1).astype(A.dtype)[:, None, None, None]   # B x 1 x 1 x 1
-    others = jnp.where(n > 1, (total - A * m) / jnp.maximum(n - 1, 1), A)
+    others = mean_of_other_parts(A, mask_BxP)                            # B x P x f x 4
     M = jnp.einsum("kf,bpfd->bpkd", B, F_BxPxfx3)                        # B x P x 4 x 3
     return jnp.einsum("bpfk,bpkd->bpfd", others, M)
