@@ -146,6 +146,9 @@ class TrainConfig:
     ckpt_every: int = 500
     keep_checkpoints: int = 2
     prefetch: int = 2
+    init_from: str = ""              # warm start: a run dir / checkpoint / shipped name whose parameters
+                                     # initialise a new run (fresh optimisers, step 0); a resumable
+                                     # checkpoint in the work dir takes precedence
 
 
 @dataclass(frozen=True)

@@ -425,3 +425,72 @@ def test_checkpoint_with_parameters_the_model_no_longer_builds_still_loads(tmp_p
     assert loaded_cfg.model.corr is False and set(loaded["gen"]) == set(params["gen"])
     for a, b in zip(jax.tree_util.tree_leaves(loaded["gen"]), jax.tree_util.tree_leaves(params["gen"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_warm_start_takes_the_parameters_and_starts_fresh_optimisers(tmp_path, data):
+    from jax_assembly.train import warm_start
+    cfg = tiny_config(steps=6, log_every=1, ckpt_every=3)  # the resume test's: one compiled step for both
+    src = lambda: ArrayBatchSource({k: data[k] for k in BATCH_KEYS}, batch_size=4, seed=0)
+    source = train(cfg, str(tmp_path / "a"), src(), progress=False, log=lambda s: None, stop_at=3)
+    fresh = create_state(jax.random.PRNGKey(1), cfg)
+    assert not _trees_equal(fresh.params, source.params)
+    warm = warm_start(fresh, str(tmp_path / "a"), cfg)
+    assert _trees_equal(warm.params, source.params)       # both the generator and the discriminator
+    assert int(warm.step) == 0 and _trees_equal(warm.rng, fresh.rng)
+    assert _trees_equal(warm.opt_gen, fresh.opt_gen) and _trees_equal(warm.opt_disc, fresh.opt_disc)
+    assert not _trees_equal(warm.opt_gen, source.opt_gen)  # the source's Adam moments are not carried over
+
+    # through train(): a new work dir starts from the source's parameters ...
+    warm_cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init_from=str(tmp_path / "a")))
+    logs = []
+    got = train(warm_cfg, str(tmp_path / "b"), src(), progress=False, log=logs.append, stop_at=0)
+    assert any("train.init_from" in s for s in logs) and _trees_equal(got.params, source.params)
+    # ... and a work dir with a checkpoint resumes it instead
+    train(cfg, str(tmp_path / "c"), src(), progress=False, log=lambda s: None, stop_at=2)
+    logs = []
+    resumed = train(warm_cfg, str(tmp_path / "c"), src(), progress=False, log=logs.append, stop_at=2)
+    assert any("resumed from step 2" in s for s in logs) and not any("train.init_from" in s for s in logs)
+    assert not _trees_equal(resumed.params["gen"], source.params["gen"])
+
+    other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, feat_dim=2 * cfg.model.feat_dim))
+    with pytest.raises(ValueError, match="does not match this config's model"):
+        warm_start(create_state(jax.random.PRNGKey(0), other), str(tmp_path / "a"), other)
+
+
+def test_train_step_is_shared_by_configs_that_differ_only_outside_the_step():
+    from jax_assembly.train import make_train_step
+    cfg = tiny_config()
+    same = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, log_every=7, eval_every=9, ckpt_every=11,
+                                                              init_from="somewhere"))
+    assert make_train_step(same) is make_train_step(cfg)
+    for change in (dict(lr=2 * cfg.train.lr), dict(clip_norm=0.5), dict(steps=cfg.train.steps + 1)):
+        other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **change))
+        assert make_train_step(other) is not make_train_step(cfg), change
+
+
+def test_resume_drops_entries_the_model_no_longer_builds(tmp_path):
+    """A run checkpointed with a module the model has since made optional (the G projection of
+    runs without part correlation): its parameters and both Adam moments hold the extra entry.
+    The run resumes; everything else comes back exactly."""
+    from jax_assembly.train import Checkpointer, make_optimizers
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, corr=False))
+    now = create_state(jax.random.PRNGKey(0), cfg)
+    extra = ja.init_params(jax.random.PRNGKey(1), dataclasses.replace(cfg.model, corr=True))["gen"]["g_proj"]
+    gen = dict(now.params["gen"], g_proj=extra)
+    tx_gen, _ = make_optimizers(cfg)
+    opt_gen = tx_gen.init(gen)
+    # non-trivial moments, so a restore that dropped or mixed up entries would show
+    opt_gen = jax.tree_util.tree_map(lambda a: a + 0.5 if a.dtype == jnp.float32 else a + 3, opt_gen)
+    old = now.replace(step=jnp.asarray(5, jnp.int32), params={"gen": gen, "disc": now.params["disc"]},
+                      opt_gen=opt_gen)
+    ck = Checkpointer(str(tmp_path), cfg)
+    ck.save(old)
+    got = ck.restore_latest(now)
+    ck.close()
+    assert int(got.step) == 5 and "g_proj" not in got.params["gen"]
+    assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(now)
+    pruned_opt = tx_gen.init(now.params["gen"])
+    pruned_opt = jax.tree_util.tree_map(lambda a: a + 0.5 if a.dtype == jnp.float32 else a + 3, pruned_opt)
+    assert _trees_equal(got.opt_gen, pruned_opt) and _trees_equal(got.params, now.params)
+    assert _trees_equal(got.opt_disc, now.opt_disc) and _trees_equal(got.rng, now.rng)

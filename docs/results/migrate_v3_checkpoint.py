@@ -3,7 +3,9 @@
 parameters and optimiser state) rewritten without it,
 into a new work dir, so that the run can be resumed by the current code (which restores
 the optimiser state into the structure the model builds now, and no longer builds that
-projection without the correlation).
+projection without the correlation). No longer needed: ``Checkpointer.restore_latest`` now
+drops stored entries the model does not build (``tests/test_train.py``); kept as the record of
+how that run was made.
 
     python docs/results/migrate_v3_checkpoint.py runs/mating_v3 runs/mating_v3_12k 12000
 """

@@ -93,12 +93,17 @@ class Checkpointer:
         if step is None:
             return None
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
+        # a run saved before a module became optional may hold entries (in the parameters and
+        # in both Adam moments) that the model no longer builds: restored, then dropped
+        step_dir = os.path.join(self.latest.directory, str(step))
+        targets = {name: _align(tree, _stored_tree(os.path.join(step_dir, name)))
+                   for name, tree in (("params", abstract.params), ("opt", _opt_tree(abstract)))}
         got = self.latest.restore(step, args=ocp.args.Composite(
-            params=ocp.args.StandardRestore(abstract.params),
-            opt=ocp.args.StandardRestore(_opt_tree(abstract)),
+            params=ocp.args.StandardRestore(targets["params"]),
+            opt=ocp.args.StandardRestore(targets["opt"]),
         ))
-        opt = got["opt"]
-        return TrainState(step=opt["step"], params=got["params"], opt_gen=opt["opt_gen"],
+        params, opt = _prune_like(got["params"], abstract.params), _prune_like(got["opt"], _opt_tree(abstract))
+        return TrainState(step=opt["step"], params=params, opt_gen=opt["opt_gen"],
                           opt_disc=opt["opt_disc"], rng=opt["rng"])
 
     def close(self):
@@ -141,9 +146,7 @@ def load_checkpoint(path: str):
     with open(os.path.join(step_dir, "config", "metadata")) as f:
         config = from_dict(json.load(f))
     abstract = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), config))
-    stored = ocp.StandardCheckpointer().metadata(os.path.join(step_dir, "params"))
-    stored_tree = getattr(stored, "item_metadata", stored)
-    stored_tree = getattr(stored_tree, "tree", stored_tree)
+    stored_tree = _stored_tree(os.path.join(step_dir, "params"))
     # inference-only checkpoints may omit the decoder / discriminator; checkpoints written
     # before a module was made optional may hold parameters the model no longer builds
     # (e.g. the G projection of a run without part correlation): restored, then dropped
@@ -152,20 +155,48 @@ def load_checkpoint(path: str):
     return _prune_like(params, abstract), config
 
 
+def _stored_tree(item_dir):
+    """The tree of array metadata orbax stored for one checkpoint item."""
+    stored = ocp.StandardCheckpointer().metadata(item_dir)
+    stored = getattr(stored, "item_metadata", stored)
+    return getattr(stored, "tree", stored)
+
+
+def _same_sequence(a, b):
+    return isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b)
+
+
+def _rebuild(like, items):
+    """A sequence of ``like``'s type (tuple, list or named tuple such as an optax state) from ``items``."""
+    items = list(items)
+    if isinstance(like, tuple) and hasattr(like, "_fields"):
+        return type(like)(*items)
+    return type(like)(items)
+
+
 def _prune_like(tree, like):
-    """``tree`` restricted to the keys present in ``like`` (recursively)."""
+    """``tree`` restricted to the keys present in ``like`` (recursively, through dicts and the
+    tuples / named tuples of optimiser states)."""
     if isinstance(tree, dict) and isinstance(like, dict):
         return {k: _prune_like(v, like[k]) for k, v in tree.items() if k in like}
+    if _same_sequence(tree, like):
+        return _rebuild(tree, (_prune_like(t, l) for t, l in zip(tree, like)))
     return tree
 
 
 def _align(abstract, stored):
     """The restore target: ``abstract``'s entries that are stored, plus stored entries the
-    model does not build (as shape/dtype structs from the stored metadata)."""
+    model does not build (as shape/dtype structs from the stored metadata). Dicts are matched
+    by key, tuples (stored as lists) by position, named tuples (optax states, stored as
+    dicts) by field."""
     if isinstance(abstract, dict) and isinstance(stored, dict):
         out = {k: _align(v, stored[k]) for k, v in abstract.items() if k in stored}
         out.update({k: _from_metadata(v) for k, v in stored.items() if k not in abstract})
         return out
+    if _same_sequence(abstract, stored):
+        return _rebuild(abstract, (_align(a, s) for a, s in zip(abstract, stored)))
+    if hasattr(abstract, "_fields") and isinstance(stored, dict) and set(abstract._fields) == set(stored):
+        return _rebuild(abstract, (_align(getattr(abstract, f), stored[f]) for f in abstract._fields))
     return abstract
 
 

@@ -10,6 +10,10 @@ Resume order (what a restarted run does, in this order):
    ``(seed, step)``, so the resumed run sees exactly the batches, and computes
    exactly the losses, of an uninterrupted one.
 
+Only when there is nothing to resume does ``train.init_from`` apply (a warm start):
+the parameters come from that checkpoint (a run dir, a step dir or a shipped name; see
+:func:`warm_start`), the optimisers, step and rng start fresh.
+
 ``Ctrl-C`` saves a checkpoint of the last completed step before exiting.
 """
 from __future__ import annotations
@@ -22,16 +26,17 @@ import time
 from typing import Callable, Iterable, Iterator, Optional, Protocol
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..config import Config, to_dict
-from .checkpoint import Checkpointer
+from .checkpoint import Checkpointer, load_checkpoint, resolve_checkpoint_dir
 from .evaluate import evaluate, format_table, summarize, summary_json
-from .state import TrainState, create_state
+from .state import TrainState, create_state, make_optimizers
 from ..batch import arrays as batch_arrays
 from .step import make_train_step
 
-__all__ = ["BatchSource", "ArrayBatchSource", "make_mesh", "shard_batch", "train", "NonFiniteLossError"]
+__all__ = ["BatchSource", "ArrayBatchSource", "make_mesh", "shard_batch", "train", "warm_start", "NonFiniteLossError"]
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -138,6 +143,43 @@ class _Progress:
             self.bar.close()
 
 
+def _shapes(tree):
+    return jax.tree_util.tree_map(lambda a: (tuple(np.shape(a)), np.dtype(a.dtype).name), tree)
+
+
+def warm_start(state: TrainState, source: str, config: Config) -> TrainState:
+    """``state`` with its parameters taken from the checkpoint ``source`` (fresh optimiser
+    states for them; step and rng as in ``state``).
+
+    The generator's parameters must match ``config``'s model exactly (same tree, shapes and
+    dtypes), otherwise a ValueError names the first difference. The discriminator's are taken
+    when the checkpoint holds a matching set and kept as initialised otherwise (shipped
+    checkpoints are inference-only).
+    """
+    params, _ = load_checkpoint(source)
+    new = dict(state.params)
+    for part in ("gen", "disc"):
+        got = params.get(part)
+        if got is None or not jax.tree_util.tree_leaves(state.params[part]):
+            continue
+        want, have = _shapes(state.params[part]), _shapes(got)
+        if want != have:
+            if part == "disc":
+                continue
+            flat_w = dict(jax.tree_util.tree_flatten_with_path(want, is_leaf=lambda x: isinstance(x, tuple))[0])
+            flat_h = dict(jax.tree_util.tree_flatten_with_path(have, is_leaf=lambda x: isinstance(x, tuple))[0])
+            diff = sorted(set(flat_w) ^ set(flat_h), key=str)
+            where = (f"{jax.tree_util.keystr(diff[0])} is only in "
+                     f"{'the new model' if diff[0] in flat_w else 'the checkpoint'}" if diff else
+                     next(f"{jax.tree_util.keystr(k)} is {flat_h[k]} there, {flat_w[k]} here"
+                          for k in flat_w if flat_w[k] != flat_h[k]))
+            raise ValueError(f"train.init_from={source!r}: its generator does not match this config's model "
+                             f"({where}); warm starts need the same architecture")
+        new[part] = jax.tree_util.tree_map(lambda a, b: jnp.asarray(b, a.dtype), state.params[part], got)
+    tx_gen, tx_disc = make_optimizers(config)
+    return state.replace(params=new, opt_gen=tx_gen.init(new["gen"]), opt_disc=tx_disc.init(new["disc"]))
+
+
 def train(
     config: Config,
     workdir: str,
@@ -171,6 +213,9 @@ def train(
         state = restored
         log(f"resumed from step {int(state.step)} ({ckpt.latest.directory})")
         _truncate_log(metrics_path, int(state.step))
+    elif t.init_from:
+        state = warm_start(state, t.init_from, config)
+        log(f"initialised the parameters from {resolve_checkpoint_dir(t.init_from)} (train.init_from)")
     start = int(state.step)
     state = _replicate(state, mesh)
     step_fn = make_train_step(config, mesh)

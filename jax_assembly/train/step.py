@@ -1,6 +1,7 @@
 """Jitted update steps: generator, discriminator, and the alternating train step."""
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -59,14 +60,24 @@ def train_step(state: TrainState, batch, config: Config):
     return state.replace(step=state.step + 1), metrics
 
 
-@functools.lru_cache(maxsize=16)
+_NOT_IN_STEP = dict(log_every=0, eval_every=0, eval_samples=0, ckpt_every=0, keep_checkpoints=0, prefetch=0,
+                   init_from="")
+"""Train settings the update step does not read (logging, evaluation, checkpoints, warm start)."""
+
+
 def make_train_step(config: Config, mesh=None):
     """The jitted train step, with the state's buffers donated (cached per config and
-    mesh, so repeated runs in one process compile once).
+    mesh, so repeated runs in one process compile once; configs that differ only in
+    logging, evaluation, checkpointing or warm start share one).
 
     With a ``jax.sharding.Mesh`` (axis ``"data"``), the batch is sharded over
     the mesh and the state replicated; XLA inserts the gradient all-reduce.
     """
+    return _make_train_step(dataclasses.replace(config, train=dataclasses.replace(config.train, **_NOT_IN_STEP)), mesh)
+
+
+@functools.lru_cache(maxsize=16)
+def _make_train_step(config: Config, mesh):
     fn = functools.partial(train_step, config=config)
     if mesh is None:
         return jit(fn, donate_argnums=0)
