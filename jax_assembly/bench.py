@@ -173,8 +173,11 @@ def run_benchmarks(quick=False, reps=5, workdir=None, preset=None):
     from .config import Config, DataConfig
     from .presets import get
 
-    if quick:
+    if quick:  # the recipe's architecture at the smoke config's sizes: the machinery, compiled fast
+        from .presets import RECIPE_MODEL
         base = get("smoke")
+        base = dataclasses.replace(base, name="quick", model=dataclasses.replace(
+            RECIPE_MODEL, k=6, feat_dim=8, fa_channels=4, fa_width=16, vn_head_channels=(8, 4), head_hidden=16))
         sizes = {"train_8": (2, 4), "train_2": (4, 2), "assemble_P": 4, "thru_B": 4, "rss": (2, 4)}
         reps = 2
     elif preset:

@@ -15,9 +15,11 @@ def test_bench_quick_writes_valid_json(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     doc = json.load(open(out))
     for section in ("train_8_parts", "train_2_parts"):
-        for key in ("step_s", "step_per_part_s", "forward_s", "backward_over_forward", "compile_s", "step_gflops_per_s"):
+        for key in ("step_s", "step_per_part_s", "forward_s", "compile_s", "step_gflops_per_s"):
             assert math.isfinite(doc[section][key]) and doc[section][key] >= 0, (section, key)
+        # a difference of two medians of 2 runs: on a loaded machine it can come out negative
+        assert math.isfinite(doc[section]["backward_over_forward"]), section
     assert doc["assemble"]["assemble_latency_s"] > 0 and doc["loading_s_per_batch"] > 0
     assert doc["peak_rss_gb"]["train_step"] > 0 and doc["matmul_peak_gflops_per_s"] > 0
-    assert doc["machine"]["backend"] == "cpu" and doc["config"]["quick"] is True
+    assert doc["machine"]["backend"] == "cpu" and doc["config"]["quick"] is True and doc["config"]["encoder"] == "fa"
     assert "train step" in res.stdout and "GFLOP/s" in res.stdout
