@@ -90,3 +90,26 @@ def test_shipped_mating_model_is_far_from_chance_on_held_out_samples():
     m = {k: float(np.mean(v)) for k, v in object_metrics(s["points"], s["mask"], R, t, s["rot"], s["trans"]).items()}
     assert m["gd"] < CHANCE_GD - GD_MARGIN, m
     assert m["pa"] >= MIN_PA, m
+
+
+FRACTURE_MAX_GD = 2.10               # the shipped model: 2.05 rad on these samples; the previous one 2.13
+
+
+def test_shipped_fracture_model_is_better_than_chance_on_held_out_samples():
+    """28 test-split samples of 2..8 pieces stored with the checkpoint. The fracture model is
+    far from the goal (test PA 2.4 %), so what is checked is where it beats chance: rotations
+    (GD below random rotations by a margin) and translations (RMSE(T) below putting every piece
+    at the object's centre). The previous shipped model (the paper's architecture after 250
+    steps: GD 2.13 rad, RMSE(T) 19.4e-2 against the centre's 18.8e-2) fails both. PA is not
+    asserted: 2.5 % on these samples against 1.8 % for random rotations is within noise."""
+    from jax_assembly.metrics import object_metrics
+    params, config = ja.load_checkpoint("fracture")
+    s = np.load(os.path.join(os.path.dirname(pretrained_path("fracture")), "samples.npz"))
+    assert s["points"].shape[0] == 28 and len(set(s["category"].tolist())) == 14
+    assert s["mask"].sum(1).max() > 2  # multi-part samples
+    R, t = ja.assemble(params, s["points"], s["mask"], config)
+    mean = lambda d: {k: float(np.mean(v)) for k, v in d.items()}
+    m = mean(object_metrics(s["points"], s["mask"], R, t, s["rot"], s["trans"]))
+    centre = mean(object_metrics(s["points"], s["mask"], R, np.zeros_like(np.asarray(t)), s["rot"], s["trans"]))
+    assert m["gd"] < FRACTURE_MAX_GD < CHANCE_GD, m
+    assert m["rmse_t"] < 0.97 * centre["rmse_t"], (m, centre)
