@@ -160,6 +160,8 @@ def warm_start(state: TrainState, source: str, config: Config) -> TrainState:
     new = dict(state.params)
     for part in ("gen", "disc"):
         got = params.get(part)
+        if got is None and part == "gen":
+            raise ValueError(f"train.init_from={source!r} holds no generator parameters")
         if got is None or not jax.tree_util.tree_leaves(state.params[part]):
             continue
         want, have = _shapes(state.params[part]), _shapes(got)
