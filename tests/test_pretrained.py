@@ -80,14 +80,21 @@ GD_MARGIN = 0.35                     # the shipped model: 1.71 rad on these samp
 MIN_PA = 0.15                        # chance: 0.67 % (random rotations); the shipped model: 26.8 %
 
 
-def test_shipped_mating_model_is_far_from_chance_on_held_out_samples():
-    # 28 test-split samples (2 per category, objects never trained on) stored with the checkpoint
+def _score_shipped(name):
+    """The shipped model's mean metrics on its 28 stored test-split samples (2 per category,
+    objects never trained on), and those of the same rotations with every part at the centre."""
     from jax_assembly.metrics import object_metrics
-    params, config = ja.load_checkpoint("mating")
-    s = np.load(os.path.join(os.path.dirname(pretrained_path("mating")), "samples.npz"))
+    params, config = ja.load_checkpoint(name)
+    s = np.load(os.path.join(os.path.dirname(pretrained_path(name)), "samples.npz"))
     assert s["points"].shape[0] == 28 and len(set(s["category"].tolist())) == 14
     R, t = ja.assemble(params, s["points"], s["mask"], config)
-    m = {k: float(np.mean(v)) for k, v in object_metrics(s["points"], s["mask"], R, t, s["rot"], s["trans"]).items()}
+    score = lambda t: {k: float(np.mean(v))
+                       for k, v in object_metrics(s["points"], s["mask"], R, t, s["rot"], s["trans"]).items()}
+    return s, score(t), score(np.zeros_like(np.asarray(t)))
+
+
+def test_shipped_mating_model_is_far_from_chance_on_held_out_samples():
+    _, m, _ = _score_shipped("mating")
     assert m["gd"] < CHANCE_GD - GD_MARGIN, m
     assert m["pa"] >= MIN_PA, m
 
@@ -102,14 +109,7 @@ def test_shipped_fracture_model_is_better_than_chance_on_held_out_samples():
     at the object's centre). The previous shipped model (the paper's architecture after 250
     steps: GD 2.13 rad, RMSE(T) 19.4e-2 against the centre's 18.8e-2) fails both. PA is not
     asserted: 2.5 % on these samples against 1.8 % for random rotations is within noise."""
-    from jax_assembly.metrics import object_metrics
-    params, config = ja.load_checkpoint("fracture")
-    s = np.load(os.path.join(os.path.dirname(pretrained_path("fracture")), "samples.npz"))
-    assert s["points"].shape[0] == 28 and len(set(s["category"].tolist())) == 14
+    s, m, centre = _score_shipped("fracture")
     assert s["mask"].sum(1).max() > 2  # multi-part samples
-    R, t = ja.assemble(params, s["points"], s["mask"], config)
-    mean = lambda d: {k: float(np.mean(v)) for k, v in d.items()}
-    m = mean(object_metrics(s["points"], s["mask"], R, t, s["rot"], s["trans"]))
-    centre = mean(object_metrics(s["points"], s["mask"], R, np.zeros_like(np.asarray(t)), s["rot"], s["trans"]))
     assert m["gd"] < FRACTURE_MAX_GD < CHANCE_GD, m
     assert m["rmse_t"] < 0.97 * centre["rmse_t"], (m, centre)

@@ -481,7 +481,8 @@ def test_resume_drops_entries_the_model_no_longer_builds(tmp_path):
     tx_gen, _ = make_optimizers(cfg)
     opt_gen = tx_gen.init(gen)
     # non-trivial moments, so a restore that dropped or mixed up entries would show
-    opt_gen = jax.tree_util.tree_map(lambda a: a + 0.5 if a.dtype == jnp.float32 else a + 3, opt_gen)
+    bump = lambda tree: jax.tree_util.tree_map(lambda a: a + 0.5 if a.dtype == jnp.float32 else a + 3, tree)
+    opt_gen = bump(opt_gen)
     old = now.replace(step=jnp.asarray(5, jnp.int32), params={"gen": gen, "disc": now.params["disc"]},
                       opt_gen=opt_gen)
     ck = Checkpointer(str(tmp_path), cfg)
@@ -490,7 +491,5 @@ def test_resume_drops_entries_the_model_no_longer_builds(tmp_path):
     ck.close()
     assert int(got.step) == 5 and "g_proj" not in got.params["gen"]
     assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(now)
-    pruned_opt = tx_gen.init(now.params["gen"])
-    pruned_opt = jax.tree_util.tree_map(lambda a: a + 0.5 if a.dtype == jnp.float32 else a + 3, pruned_opt)
-    assert _trees_equal(got.opt_gen, pruned_opt) and _trees_equal(got.params, now.params)
+    assert _trees_equal(got.opt_gen, bump(tx_gen.init(now.params["gen"]))) and _trees_equal(got.params, now.params)
     assert _trees_equal(got.opt_disc, now.opt_disc) and _trees_equal(got.rng, now.rng)

@@ -143,8 +143,10 @@ class _Progress:
             self.bar.close()
 
 
-def _shapes(tree):
-    return jax.tree_util.tree_map(lambda a: (tuple(np.shape(a)), np.dtype(a.dtype).name), tree)
+def _leaf_shapes(tree):
+    """``{path: (shape, dtype)}`` of a parameter tree."""
+    return {jax.tree_util.keystr(path): (tuple(np.shape(a)), np.dtype(a.dtype).name)
+            for path, a in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
 def warm_start(state: TrainState, source: str, config: Config) -> TrainState:
@@ -157,26 +159,21 @@ def warm_start(state: TrainState, source: str, config: Config) -> TrainState:
     checkpoints are inference-only).
     """
     params, _ = load_checkpoint(source)
+    if params.get("gen") is None:
+        raise ValueError(f"train.init_from={source!r} holds no generator parameters")
     new = dict(state.params)
     for part in ("gen", "disc"):
         got = params.get(part)
-        if got is None and part == "gen":
-            raise ValueError(f"train.init_from={source!r} holds no generator parameters")
         if got is None or not jax.tree_util.tree_leaves(state.params[part]):
             continue
-        want, have = _shapes(state.params[part]), _shapes(got)
+        want, have = _leaf_shapes(state.params[part]), _leaf_shapes(got)
         if want != have:
             if part == "disc":
                 continue
-            flat_w = dict(jax.tree_util.tree_flatten_with_path(want, is_leaf=lambda x: isinstance(x, tuple))[0])
-            flat_h = dict(jax.tree_util.tree_flatten_with_path(have, is_leaf=lambda x: isinstance(x, tuple))[0])
-            diff = sorted(set(flat_w) ^ set(flat_h), key=str)
-            where = (f"{jax.tree_util.keystr(diff[0])} is only in "
-                     f"{'the new model' if diff[0] in flat_w else 'the checkpoint'}" if diff else
-                     next(f"{jax.tree_util.keystr(k)} is {flat_h[k]} there, {flat_w[k]} here"
-                          for k in flat_w if flat_w[k] != flat_h[k]))
+            path = min(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
             raise ValueError(f"train.init_from={source!r}: its generator does not match this config's model "
-                             f"({where}); warm starts need the same architecture")
+                             f"({path} is {have.get(path, 'missing')} there, {want.get(path, 'missing')} here); "
+                             f"warm starts need the same architecture")
         new[part] = jax.tree_util.tree_map(lambda a, b: jnp.asarray(b, a.dtype), state.params[part], got)
     tx_gen, tx_disc = make_optimizers(config)
     return state.replace(params=new, opt_gen=tx_gen.init(new["gen"]), opt_disc=tx_disc.init(new["disc"]))
