@@ -39,6 +39,9 @@ class ModelConfig:
     frame: str = "pca"               # fa encoder: "pca" (equivariant frame averaging) | "none" (raw coordinates)
     fa_channels: int = 64            # fa encoder: channels of its two edge convolutions
     fa_width: int = 256              # fa encoder: channels of its point-wise layer (pooled by max and mean)
+    fa_branches: str = "average"     # fa encoder: "average" the four sign-flip branches (frame averaging) |
+                                     # "hypotheses": pose each branch, keep the best-scored (loss.branch trains
+                                     # the score); a part its flips map onto itself still gets a pose
     encoder_chunk: int = 0           # >0: encode parts this many at a time, rematerialised (less memory)
     corr: bool = True                # part correlation H_i (False: the "w/o Corr" ablation)
     corr_residual: bool = False      # H_i = F_i + correlation (keeps the part's own features)
@@ -111,6 +114,8 @@ class LossConfig:
     recon: float = 1.0               # canonical reconstruction chamfer
     embed: float = 0.1               # translation embedding
     adv: float = 0.05                # generator adversarial term L_G; 0 also stops training the discriminator
+    branch: float = 0.5              # model.fa_branches="hypotheses": cross-entropy of the branch scores
+                                     # towards the branch whose pose is closest to the ground truth
     azimuth_free: Tuple[str, ...] = ()  # categories whose pose losses take the best rotation of the whole
                                      # predicted object about z first (surfaces of revolution have no azimuth)
     symmetric: str = "none"          # "part" | "object": pose losses take the closest of the turns that map the

@@ -212,3 +212,51 @@ def test_cut_faces_are_left_out_of_the_symmetry():
     without = np.asarray(losses.self_symmetric(losses.SYMMETRY_TURNS, Wj, valid, 1.25, pj))[:, 0]
     assert not with_faces[half_turns].any()
     assert without[half_turns].all() and without[0] and not without[[1, 3, 5, 7]].any()
+
+
+def _rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], np.float32)
+
+
+def test_best_hypothesis_takes_each_parts_closest_pose():
+    """Two parts, three hypotheses each, ground truth the identity at the origin: costs are
+    ``GD + |dt|`` (hand-computed), and the winner's pose is returned as it is."""
+    R = np.stack([np.stack([_rz(1.0), _rx(0.2), _rz(0.5)]),                   # part 0: d=1 is 0.2 rad off
+                  np.stack([_rx(0.3), _rx(0.3), _rz(2.0)])])[None]             # part 1: d=0, d=1 equal GD
+    t = np.zeros((1, 2, 3, 3), np.float32)
+    t[0, 1, 0] = [0.5, 0.0, 0.0]                                                # part 1, d=0: 0.5 away
+    t[0, 0, 2] = [0.0, 0.0, 0.1]
+    R_gt, t_gt = jnp.broadcast_to(jnp.eye(3), (1, 2, 3, 3)), jnp.zeros((1, 2, 3))
+    mask = jnp.ones((1, 2), bool)
+    Rw, tw, win = losses.best_hypothesis(jnp.asarray(R), jnp.asarray(t), R_gt, t_gt, mask)
+    assert np.asarray(win).tolist() == [[1, 1]]
+    np.testing.assert_allclose(np.asarray(Rw[0, 0]), _rx(0.2), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tw[0, 1]), 0.0)
+    # weighting the rotation out makes part 0's translation decide: d=0 and d=1 sit at the origin
+    _, _, win = losses.best_hypothesis(jnp.asarray(R), jnp.asarray(t), R_gt, t_gt, mask, w_rot=0.0)
+    assert int(win[0, 1]) == 1 and int(win[0, 0]) in (0, 1)
+
+
+def test_best_hypothesis_turns_each_hypothesis_about_z_for_azimuth_free_objects():
+    """A hypothesis a turn about z away from the ground truth (the whole object turned) costs
+    nothing on an azimuth-free object and is then returned turned back; on another object
+    the closer, untouched hypothesis wins."""
+    R = np.stack([np.stack([_rz(1.5), _rx(0.4)]), np.stack([_rz(1.5), _rx(0.4)])])[None]   # 1 x 2 x 2
+    t = np.zeros((1, 2, 2, 3), np.float32)
+    R_gt, t_gt = jnp.broadcast_to(jnp.eye(3), (1, 2, 3, 3)), jnp.zeros((1, 2, 3))
+    mask = jnp.ones((1, 2), bool)
+    Rw, _, win = losses.best_hypothesis(jnp.asarray(R), jnp.asarray(t), R_gt, t_gt, mask, jnp.array([True]))
+    assert np.asarray(win).tolist() == [[0, 0]]
+    np.testing.assert_allclose(np.asarray(Rw[0]), np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-5)
+    _, _, win = losses.best_hypothesis(jnp.asarray(R), jnp.asarray(t), R_gt, t_gt, mask, jnp.array([False]))
+    assert np.asarray(win).tolist() == [[1, 1]]
+
+
+def test_branch_loss_is_the_cross_entropy_towards_the_winner():
+    logits = np.array([[[2.0, 0.0, -1.0], [0.0, 0.0, 0.0], [5.0, 1.0, 1.0]]], np.float32)
+    winner = jnp.array([[0, 2, 1]])
+    mask = jnp.array([[True, True, False]])
+    logp = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
+    expected = -(logp[0, 0, 0] + logp[0, 1, 2]) / 2
+    assert float(losses.branch_loss(jnp.asarray(logits), winner, mask)) == pytest.approx(expected, rel=1e-5)

@@ -496,3 +496,97 @@ def test_translation_context_refuses_heads_it_cannot_weight(change):
     cfg = dataclasses.replace(TINY, **{**dict(rot_head="vn_svd", head_trans="vector", trans_context=4), **change})
     with pytest.raises(ValueError, match="trans_context"):
         ja.init_params(jax.random.PRNGKey(0), cfg)
+
+
+# ----------------------------------------------------------------------------- branch hypotheses
+HYP = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
+                          head_trans="vector", recon=False, adv=False, te=False, fa_branches="hypotheses")
+
+
+def _d2_symmetric_part(seed, n=16):
+    """A centred anisotropic cloud that the three half turns about its axes map onto itself
+    (``4 n`` points), turned by a random rotation: what a box or a cylinder looks like."""
+    x = jax.random.normal(jax.random.PRNGKey(seed), (n, 3)) * jnp.array([0.3, 0.15, 0.07])
+    flips = jnp.asarray(g.SIGN_FLIPS)
+    pts = (x[None] * flips[:, None]).reshape(-1, 3)
+    return pts @ _rot(seed).T
+
+
+def test_frame_averaging_cancels_on_a_part_its_sign_flips_map_onto_itself():
+    """The averaged encoder's ``F`` of an exactly D2-symmetric part is zero (its four branches
+    agree and the flips sum to zero), so no pose can be read from it; the hypotheses are four
+    proper rotations, a half turn apart pairwise, each of which poses the part equally well."""
+    pts = _d2_symmetric_part(3)
+    avg = dataclasses.replace(HYP, fa_branches="average")
+    params = ja.init_params(jax.random.PRNGKey(0), avg)
+    F, _ = E.fa_encoder_apply(params["gen"]["encoder"], pts, avg)
+    F_d, _, _ = E.fa_encoder_branches(params["gen"]["encoder"], pts, avg)
+    assert float(jnp.linalg.norm(F)) <= 1e-4 * float(jnp.linalg.norm(F_d[0]))
+    out = forward(ja.init_params(jax.random.PRNGKey(0), HYP), pts[None, None], jnp.ones((1, 1), bool), HYP)
+    R_d = out["rot_hyp"][0, 0]                                                  # 4 x 3 x 3
+    np.testing.assert_allclose(np.asarray(R_d @ jnp.swapaxes(R_d, -1, -2)), np.broadcast_to(np.eye(3), (4, 3, 3)),
+                               atol=1e-4)
+    np.testing.assert_allclose(np.asarray(jnp.linalg.det(R_d)), 1.0, atol=1e-4)
+    gd = g.geodesic_distance(R_d[:, None], R_d[None, :])
+    np.testing.assert_allclose(np.asarray(gd)[~np.eye(4, dtype=bool)], np.pi, atol=2e-2)
+    # each hypothesis maps the (symmetric) part onto the same set of points
+    posed = jnp.einsum("dij,nj->dni", R_d, pts)
+    for d in range(1, 4):
+        assert float(g.chamfer_distance(posed[d], posed[0])) <= 1e-6
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_hypotheses_are_equivariant_and_permute_with_their_scores(seed):
+    """Every part turned by its own uniformly random rotation (and moved): each part's set of
+    hypotheses turns with it (as a set, with its scores), and the selected pose keeps the
+    assembled points where they were."""
+    params = ja.init_params(jax.random.PRNGKey(seed), HYP)
+    fwd = jax.jit(lambda p, m: forward(params, p, m, HYP))
+    pts = _parts(40 + seed)
+    mask = jnp.array([[True, True, True], [True, True, False]])
+    out = fwd(pts, mask)
+    moved, Qs = pts, {}
+    for b in range(2):
+        for p in range(3):
+            Qs[b, p] = _rot(70 + 10 * seed + 3 * b + p)
+            moved = _rotate_part(moved, b, p, Qs[b, p], shift=0.2 * jax.random.normal(jax.random.PRNGKey(b * 3 + p), (3,)))
+    out_m = fwd(moved, mask)
+    m = np.asarray(mask)
+    assert _rel(_assembled(out_m, moved)[m], _assembled(out, pts)[m]) <= 1e-3
+    for (b, p), Q in Qs.items():
+        if not m[b, p]:
+            continue
+        logits, logits_m = np.asarray(out["branch_logits"][b, p]), np.asarray(out_m["branch_logits"][b, p])
+        perm = [int(np.argmin(np.abs(logits_m - v))) for v in logits]               # branch d -> its image
+        assert sorted(perm) == [0, 1, 2, 3]
+        np.testing.assert_allclose(logits_m[perm], logits, atol=1e-4)
+        for d, e in enumerate(perm):
+            assert _rel(out_m["rot_hyp"][b, p, e], out["rot_hyp"][b, p, d] @ Q.T) <= 1e-3
+        best = int(np.argmax(logits))
+        np.testing.assert_allclose(np.asarray(out["rot"][b, p]), np.asarray(out["rot_hyp"][b, p, best]), atol=1e-6)
+
+
+def test_hypotheses_mode_refuses_what_it_does_not_combine_with():
+    for change, word in ((dict(corr=True), "corr"), (dict(encoder="vn"), "encoder"), (dict(te=True), "te"),
+                         (dict(trans_context=2), "trans_context")):
+        with pytest.raises(ValueError, match=word):
+            ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(HYP, **change))
+    with pytest.raises(ValueError, match="fa_branches"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(HYP, fa_branches="vote"))
+
+
+def test_hypotheses_train_step_has_finite_gradients_and_a_branch_term():
+    from jax_assembly.train import objective
+    cfg = ja.Config(model=HYP, loss=ja.LossConfig(recon=0.0, embed=0.0, adv=0.0, trans_dist=1.0))
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    pts = _parts(13, B=2, P=3)
+    mask = jnp.array([[True, True, False], [True, True, True]])
+    pts = jnp.where(mask[..., None, None], pts, 0.0)
+    batch = {"points": pts, "mask": mask, "rot": g.random_rotation(jax.random.PRNGKey(5), (2, 3)),
+             "trans": 0.1 * jax.random.normal(jax.random.PRNGKey(6), (2, 3, 3)), "azimuth_free": jnp.array([True, False])}
+    (total, (terms, _)), grads = jax.jit(jax.value_and_grad(
+        lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg), has_aux=True))(params)
+    assert set(terms) == {"rot", "trans", "trans_dist", "point", "branch"}
+    assert 0.0 < float(terms["branch"]) and np.isfinite(float(total))
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
+    assert float(jnp.abs(grads["gen"]["encoder"]["score"]["w"]).max()) > 0   # the scores are trained

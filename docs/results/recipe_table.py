@@ -21,6 +21,7 @@ ROWS = [
     ("plus_adv", "recipe + adversarial loss (`model.adv=True`)"),
     ("plus_corr_res", "recipe + part correlation added to `F_i` (`model.corr_residual=True`)"),
     ("trans_ctx", "recipe + inter-part translation context (`model.trans_context=4`)"),
+    ("fa_hypotheses", "recipe, the four frame branches posed as hypotheses (`model.fa_branches=hypotheses`)"),
 ]
 COLS = ["PA %", "GD rad", "RMSE(T) x1e-2", "CD x1e-3", "PA* %", "GD* rad"]
 

@@ -39,4 +39,5 @@ run plus_te_input configs/mating.py --set model.te=True --set model.te_frame=inp
 run plus_corr_res configs/mating.py --set model.corr=True --set model.corr_residual=True
 run trans_ctx  configs/mating.py --set model.trans_context=4
 run sym_part_rel configs/mating.py --set loss.symmetric=part
+run fa_hypotheses configs/mating.py --set model.fa_branches=hypotheses
 echo "== queue done $(date -u +%FT%TZ)"

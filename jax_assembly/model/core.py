@@ -10,13 +10,14 @@ import numpy as np
 from .._jit import jit
 from ..config import Config, ModelConfig
 from .correlation import correlate, g_proj_init, mean_of_other_parts
-from .encoder import encoder_apply, encoder_init
+from .encoder import encoder_apply, encoder_init, fa_encoder_branches
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
 
 __all__ = ["model_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
            "discriminate", "count_params", "validate_inputs"]
 
 _TE_FRAMES = ("input", "assembled")
+FA_BRANCHES = ("average", "hypotheses")
 
 
 def model_config(config) -> ModelConfig:
@@ -44,6 +45,15 @@ def init_params(key, config):
                          f"{cfg.rot_head!r}, head_trans={cfg.head_trans!r})")
     if cfg.trans_context < 0:
         raise ValueError(f"model.trans_context must be >= 0, got {cfg.trans_context}")
+    if cfg.fa_branches not in FA_BRANCHES:
+        raise ValueError(f"unknown model.fa_branches {cfg.fa_branches!r}; expected one of {FA_BRANCHES}")
+    if cfg.fa_branches == "hypotheses":
+        clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"), ("frame != 'pca'", cfg.frame != "pca"),
+                                       ("corr", cfg.corr), ("te", cfg.te), ("trans_context", cfg.trans_context),
+                                       ("encoder_chunk", cfg.encoder_chunk)) if on]
+        if clash:
+            raise ValueError("model.fa_branches='hypotheses' poses each branch of the frame-averaged encoder "
+                             "(encoder='fa', frame='pca') on its own; it does not combine with " + ", ".join(clash))
     if cfg.corr_residual and not cfg.corr:
         raise ValueError("model.corr_residual=True adds the part correlation to F_i, but model.corr is False "
                          "(no correlation to add): set model.corr=True as well")
@@ -138,6 +148,8 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     centred = parts_BxPxNx3 - centroid[..., None, :]
     placeholder = placeholder_part(parts_BxPxNx3.shape[-2]).astype(centred.dtype)
     centred = jnp.where(mask[..., None, None], centred, placeholder)  # padded slots: see placeholder_part
+    if cfg.fa_branches == "hypotheses":
+        return _forward_hypotheses(gen, centred, centroid, mask, cfg)
     extra = {}
     if whole_BxNx3 is not None:
         whole = whole_BxNx3 - jnp.mean(whole_BxNx3, axis=-2, keepdims=True)
@@ -159,6 +171,36 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     R = jnp.where(mask[..., None, None], R, eye)
     trans = jnp.where(mask[..., None], trans, 0.0)
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
+
+
+def _mask_poses(R, trans, mask):
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
+    m = mask.reshape(mask.shape + (1,) * (R.ndim - 2 - mask.ndim))
+    return jnp.where(m[..., None, None], R, eye), jnp.where(m[..., None], trans, 0.0)
+
+
+def _forward_hypotheses(gen, centred_BxPxNx3, centroid_BxPx3, mask_BxP, cfg):
+    """``model.fa_branches="hypotheses"``: the pose head on each of the D branches of
+    :func:`~jax_assembly.model.encoder.fa_encoder_branches`, and the best-scored branch's pose.
+
+    Also returns ``rot_hyp`` ``[B, P, D, 3, 3]``, ``trans_hyp`` ``[B, P, D, 3]`` and
+    ``branch_logits`` ``[B, P, D]``. A rotation of a part rotates its hypotheses and permutes
+    them with their scores, so the selected pose stays equivariant (ties aside: when the
+    flips map a part onto itself, its branches agree up to those flips and any is a pose)."""
+    B, P = centred_BxPxNx3.shape[:2]
+    enc = jax.vmap(functools.partial(fa_encoder_branches, cfg=cfg), in_axes=(None, 0))
+    F_d, inv_d, logits = enc(gen["encoder"], centred_BxPxNx3.reshape((B * P,) + centred_BxPxNx3.shape[2:]))
+    F_d = F_d.reshape((B, P) + F_d.shape[1:])                                   # B x P x D x f x 3
+    inv_d = inv_d.reshape((B, P) + inv_d.shape[1:])
+    logits = logits.reshape(B, P, -1)
+    R_d, t_c = pose_head_apply(gen["head"], F_d, cfg)                           # B x P x D x 3 x 3, B x P x D x 3
+    trans_d = t_c - jnp.einsum("bpdij,bpj->bpdi", R_d, centroid_BxPx3)
+    R_d, trans_d = _mask_poses(R_d, trans_d, mask_BxP)
+    best = jnp.argmax(logits, axis=-1)                                          # B x P
+    pick = lambda x: jnp.take_along_axis(x, best.reshape(B, P, *(1,) * (x.ndim - 2)), axis=2)[:, :, 0]
+    F, inv = pick(F_d), pick(inv_d)
+    return {"rot": pick(R_d), "trans": pick(trans_d), "F": F, "inv": inv, "H": F, "centroid": centroid_BxPx3,
+            "rot_hyp": R_d, "trans_hyp": trans_d, "branch_logits": logits}
 
 
 @functools.partial(jit, static_argnames=("config",))

@@ -21,7 +21,7 @@ from .. import geometry, graph, vn
 from ..ops import matmul_last
 
 __all__ = ["vn_encoder_init", "vn_encoder_apply", "vn_edge_backbone", "dgcnn_encoder_init", "dgcnn_encoder_apply",
-           "fa_encoder_init", "fa_encoder_apply", "encoder_init", "encoder_apply"]
+           "fa_encoder_init", "fa_encoder_apply", "fa_encoder_branches", "encoder_init", "encoder_apply"]
 
 
 # ----------------------------------------------------------------------------- VN-DGCNN
@@ -270,14 +270,15 @@ def _fa_branch(params, X_Nx3, idx_Nxk, log_scale):
     return jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), log_scale[None]])
 
 
-def fa_encoder_apply(params, pts_Nx3, cfg):
-    """Frame-averaged point network on one centred part -> ``(F_fx3, inv_fx3)``.
+def fa_encoder_branches(params, pts_Nx3, cfg):
+    """The branches of the frame-averaged network, not yet combined:
+    ``(F_Dxfx3, inv_Dxfx3, score_D)``.
 
     Branch ``d`` (frame ``E_d``, columns = axes) sees ``pts @ E_d / scale`` and gives a pooled
     feature ``g_d``, read out as ``F_d = W_F(g_d) @ E_d.T`` (``f x 3``), ``inv_d = W_I(g_d)``
-    and a score; ``F`` and ``inv`` are the softmax(score)-weighted sums over the branches,
-    so ``F(pts @ Q.T) == F(pts) @ Q.T`` and ``inv`` is invariant. The kNN graph (on the
-    points themselves) is the same for every branch.
+    and a score ``s_d``. A rotation of the input rotates every ``F_d`` and permutes the
+    branches; ``inv_d`` and ``s_d`` are invariant. The kNN graph (on the points themselves)
+    is the same for every branch.
     """
     frames, scale = _frames(cfg, pts_Nx3)
     idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)
@@ -287,7 +288,21 @@ def fa_encoder_apply(params, pts_Nx3, cfg):
     F_d = (g @ params["to_F"]["w"] + params["to_F"]["b"]).reshape(-1, f, 3)
     F_d = jnp.einsum("dfk,dik->dfi", F_d, frames) * scale                   # rotate back: W(g) @ E_d.T
     inv_d = (g @ params["to_inv"]["w"] + params["to_inv"]["b"]).reshape(-1, f, 3)
-    pi = jax.nn.softmax(g @ params["score"]["w"][:, 0] + params["score"]["b"][0])
+    return F_d, inv_d, g @ params["score"]["w"][:, 0] + params["score"]["b"][0]
+
+
+def fa_encoder_apply(params, pts_Nx3, cfg):
+    """Frame-averaged point network on one centred part -> ``(F_fx3, inv_fx3)``: the
+    softmax(score)-weighted sums over the branches of :func:`fa_encoder_branches`, so
+    ``F(pts @ Q.T) == F(pts) @ Q.T`` and ``inv`` is invariant.
+
+    A part that a sign flip of its principal axes maps onto itself (a box, a cylinder) gives
+    four equal ``g_d``, and ``sum_d F_d`` cancels (the flips sum to zero): an equivariant
+    output cannot single out one of the poses such a part cannot tell apart
+    (``model.fa_branches="hypotheses"`` keeps the branches apart instead).
+    """
+    F_d, inv_d, score_d = fa_encoder_branches(params, pts_Nx3, cfg)
+    pi = jax.nn.softmax(score_d)
     return jnp.einsum("d,dfi->fi", pi, F_d), jnp.einsum("d,dfi->fi", pi, inv_d)
 
 
