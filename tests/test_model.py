@@ -590,3 +590,16 @@ def test_hypotheses_train_step_has_finite_gradients_and_a_branch_term():
     assert 0.0 < float(terms["branch"]) and np.isfinite(float(total))
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
     assert float(jnp.abs(grads["gen"]["encoder"]["score"]["w"]).max()) > 0   # the scores are trained
+
+
+@pytest.mark.parametrize("cfg", [dataclasses.replace(HYP, fa_branches="average"), HYP], ids=["average", "hypotheses"])
+def test_chunked_encoding_gives_the_same_poses(cfg):
+    """``model.encoder_chunk`` (parts encoded a few at a time, rematerialised) changes memory,
+    not results: 6 parts in chunks of 4 (one padded chunk) pose as in one call."""
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    pts = _parts(31)
+    mask = jnp.array([[True, True, True], [True, True, False]])
+    out = forward(params, pts, mask, cfg)
+    out_c = forward(params, pts, mask, dataclasses.replace(cfg, encoder_chunk=4))
+    for k in ("rot", "trans") + (("rot_hyp", "branch_logits") if cfg.fa_branches == "hypotheses" else ()):
+        np.testing.assert_allclose(np.asarray(out_c[k]), np.asarray(out[k]), atol=1e-5, err_msg=k)

@@ -49,8 +49,7 @@ def init_params(key, config):
         raise ValueError(f"unknown model.fa_branches {cfg.fa_branches!r}; expected one of {FA_BRANCHES}")
     if cfg.fa_branches == "hypotheses":
         clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"), ("frame != 'pca'", cfg.frame != "pca"),
-                                       ("corr", cfg.corr), ("te", cfg.te), ("trans_context", cfg.trans_context),
-                                       ("encoder_chunk", cfg.encoder_chunk)) if on]
+                                       ("corr", cfg.corr), ("te", cfg.te), ("trans_context", cfg.trans_context)) if on]
         if clash:
             raise ValueError("model.fa_branches='hypotheses' poses each branch of the frame-averaged encoder "
                              "(encoder='fa', frame='pca') on its own; it does not combine with " + ", ".join(clash))
@@ -81,8 +80,9 @@ def validate_inputs(parts, mask):
         raise ValueError(f"mask must be [B, P] = {list(parts.shape[:2])}, got {list(mask.shape)}")
 
 
-def encode_parts(gen, pts_BxPxNx3, cfg):
-    """Encode every part -> ``(F, inv)`` ``[B, P, f, 3]``.
+def encode_parts(gen, pts_BxPxNx3, cfg, encode_one=encoder_apply):
+    """Encode every part -> ``(F, inv)`` ``[B, P, f, 3]`` (or whatever ``encode_one(params,
+    pts_Nx3, cfg)`` returns for one part, with ``[B, P]`` in front of every output).
 
     By default all parts are encoded in one vmapped call (fastest). With
     ``cfg.encoder_chunk = c > 0`` the ``B * P`` parts are encoded ``c`` at a time in
@@ -90,20 +90,20 @@ def encode_parts(gen, pts_BxPxNx3, cfg):
     chunk's activations instead of the whole batch's (peak memory / ~B*P/c, for
     ~1.3x the time).
     """
-    enc = jax.vmap(functools.partial(encoder_apply, cfg=cfg), in_axes=(None, 0))
+    enc = jax.vmap(functools.partial(encode_one, cfg=cfg), in_axes=(None, 0))
     B, P = pts_BxPxNx3.shape[:2]
     n, c = B * P, cfg.encoder_chunk
     flat = pts_BxPxNx3.reshape((n,) + pts_BxPxNx3.shape[2:])
     if c <= 0 or c >= n:
-        F, inv = enc(gen["encoder"], flat)
+        out = enc(gen["encoder"], flat)
     else:
         pad = (-n) % c
         if pad:
             flat = jnp.concatenate([flat, jnp.zeros((pad,) + flat.shape[1:], flat.dtype)])
         body = jax.checkpoint(lambda x: enc(gen["encoder"], x))
-        F, inv = jax.lax.map(body, flat.reshape((-1, c) + flat.shape[1:]))
-        F, inv = F.reshape((-1,) + F.shape[2:])[:n], inv.reshape((-1,) + inv.shape[2:])[:n]
-    return F.reshape((B, P) + F.shape[1:]), inv.reshape((B, P) + inv.shape[1:])
+        out = jax.lax.map(body, flat.reshape((-1, c) + flat.shape[1:]))
+        out = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], out)
+    return jax.tree_util.tree_map(lambda x: x.reshape((B, P) + x.shape[1:]), out)
 
 
 def placeholder_part(n: int):
@@ -167,13 +167,12 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     R, t_c = pose_head_apply(gen["head"], H, cfg, translation_context(inv, mask) if cfg.trans_context else None)
     # the heads pose the centred part: R (x - c) + t_c = R x + (t_c - R c)
     trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid)
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
-    R = jnp.where(mask[..., None, None], R, eye)
-    trans = jnp.where(mask[..., None], trans, 0.0)
+    R, trans = _mask_poses(R, trans, mask)
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
 
 
 def _mask_poses(R, trans, mask):
+    """Padded parts (``mask`` False; ``R [B, P, ..., 3, 3]``, ``trans [B, P, ..., 3]``) get the identity pose."""
     eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
     m = mask.reshape(mask.shape + (1,) * (R.ndim - 2 - mask.ndim))
     return jnp.where(m[..., None, None], R, eye), jnp.where(m[..., None], trans, 0.0)
@@ -188,11 +187,7 @@ def _forward_hypotheses(gen, centred_BxPxNx3, centroid_BxPx3, mask_BxP, cfg):
     them with their scores, so the selected pose stays equivariant (ties aside: when the
     flips map a part onto itself, its branches agree up to those flips and any is a pose)."""
     B, P = centred_BxPxNx3.shape[:2]
-    enc = jax.vmap(functools.partial(fa_encoder_branches, cfg=cfg), in_axes=(None, 0))
-    F_d, inv_d, logits = enc(gen["encoder"], centred_BxPxNx3.reshape((B * P,) + centred_BxPxNx3.shape[2:]))
-    F_d = F_d.reshape((B, P) + F_d.shape[1:])                                   # B x P x D x f x 3
-    inv_d = inv_d.reshape((B, P) + inv_d.shape[1:])
-    logits = logits.reshape(B, P, -1)
+    F_d, inv_d, logits = encode_parts(gen, centred_BxPxNx3, cfg, fa_encoder_branches)   # B x P x D x ...
     R_d, t_c = pose_head_apply(gen["head"], F_d, cfg)                           # B x P x D x 3 x 3, B x P x D x 3
     trans_d = t_c - jnp.einsum("bpdij,bpj->bpdi", R_d, centroid_BxPx3)
     R_d, trans_d = _mask_poses(R_d, trans_d, mask_BxP)
