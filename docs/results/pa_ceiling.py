@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""The part accuracy an oracle could reach on the synthetic mating test split under the
-paper's protocol, given that the canonical frame of a symmetric object cannot be told
+"""The part accuracy an oracle could reach on a synthetic benchmark's test split (mating,
+or fracture with ``fracture`` as the third argument) under the paper's protocol, given that the canonical frame of a symmetric object cannot be told
 from its parts.
 
 A turn ``s`` about the object's centroid is *indistinguishable* when the GT-assembled whole
@@ -13,6 +13,10 @@ oracle that knows everything else and picks one of the indistinguishable turns s
 the turns that leave that part (cut face included) where it was.
 
     python docs/results/pa_ceiling.py docs/results/recipe/pa_ceiling.json
+    python docs/results/pa_ceiling.py docs/results/recipe/pa_ceiling_fracture.json test fracture
+
+(The fracture generator's Voronoi seeds are uniform in the object's volume, so they too are
+drawn from a distribution that the object's symmetries leave unchanged.)
 """
 import collections
 import json
@@ -54,11 +58,11 @@ def per_sample(gt_BxPxNx3, mask_BxP):
     return jnp.sum(whole[:, :, None] & part, axis=0) / n_sym[:, None], n_sym
 
 
-def main(out, split="test"):
-    cfg = presets.get("mating")
+def main(out, split="test", preset="mating"):
+    cfg = presets.get(preset)
     ds = open_split(cfg.data, split, seed=12345)
     ceil, nsym, cats = [], [], []
-    for b in ds.batches(16, 0, drop_last=False):
+    for b in ds.batches(16 if cfg.data.max_parts <= 2 else 2, 0, drop_last=False):
         gt = apply_pose(jnp.asarray(b["rot"]), jnp.asarray(b["trans"]), jnp.asarray(b["points"]))
         m = np.asarray(b["mask"], bool)
         c, n = per_sample(gt, jnp.asarray(m))
@@ -68,7 +72,7 @@ def main(out, split="test"):
             cats += [b["category"][j]] * int(m[j].sum())
             nsym.append((b["category"][j], int(n[j])))
     ceil, cats = np.array(ceil), np.array(cats)
-    res = {"split": split, "parts": len(ceil), "whole_tolerance": TOLERANCE, "pa_threshold": PA_THRESHOLD,
+    res = {"preset": preset, "split": split, "parts": len(ceil), "whole_tolerance": TOLERANCE, "pa_threshold": PA_THRESHOLD,
            "candidate_turns": int(S.shape[0]), "oracle_pa": float(ceil.mean()), "by_category": {}}
     by = collections.defaultdict(list)
     for c, n in nsym:
