@@ -8,8 +8,11 @@ minutes.
 import glob
 import json
 import os
+import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+from make_tables import train_record  # noqa: E402  (docs/results/make_tables.py)
 COLS = ["PA %", "GD rad", "RMSE(T) x1e-2", "PA* %", "GD* rad"]
 LABELS = {  # run name -> what changed against the mating recipe (docs/results/capacity/probe14.sh NAME ...)
     "recipe": "the mating recipe",
@@ -24,19 +27,13 @@ LABELS = {  # run name -> what changed against the mating recipe (docs/results/c
 ORDER = list(LABELS)
 
 
-def minutes(name):
-    recs = [json.loads(line) for line in open(os.path.join(HERE, f"probe14_{name}.metrics.jsonl")) if line.strip()]
-    train = [r for r in recs if r["split"] == "train"]
-    return train[-1]["step"], sum(r.get("time", 0.0) for r in train) / 60.0
-
-
 def main():
     print("| probe14 run | steps | train min | " + " | ".join(COLS) + " |")
     print("|---" * (len(COLS) + 3) + "|")
     names = [os.path.basename(p)[len("probe14_"):-len(".json")] for p in glob.glob(os.path.join(HERE, "probe14_*.json"))]
     for name in sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n)):
         t = json.load(open(os.path.join(HERE, f"probe14_{name}.json")))["table"]["overall"]
-        steps, mins = minutes(name)
+        steps, mins = train_record(f"capacity/probe14_{name}")
         print(f"| {LABELS.get(name, name)} | {steps} | {mins:.0f} | " + " | ".join(f"{t[c]:.2f}" for c in COLS) + " |")
 
 
