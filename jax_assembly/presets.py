@@ -15,7 +15,7 @@ __all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "RECIPE_LOSS"
            "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "get"]
 
 ABLATIONS = ("no_corr", "no_te", "no_adv", "baseline")
-MATING_STEPS = 9000
+MATING_STEPS = 24000
 FRACTURE_STEPS = 4500
 
 

@@ -76,8 +76,8 @@ def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
 
 
 CHANCE_GD = np.pi / 2 + 2 / np.pi   # mean geodesic distance between two Haar-random rotations (2.207 rad)
-GD_MARGIN = 0.35                     # the shipped model: 1.71 rad on these samples
-MIN_PA = 0.15                        # chance: 0.67 % (random rotations); the shipped model: 26.8 %
+GD_MARGIN = 0.55                     # the shipped model: 1.47 rad on these samples; the two before it 1.71, 1.83
+MIN_PA = 0.15                        # chance: 0.67 % (random rotations); the shipped model: 26.8 % (the one before it too; the one before that 12.5 %)
 
 
 def _score_shipped(name):
