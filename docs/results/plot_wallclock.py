@@ -27,13 +27,14 @@ def val_curve(path):
 
 def main(out, runs):
     fig, (ax_pa, ax_gd) = plt.subplots(1, 2, figsize=(9, 3.4))
-    for spec in runs:
+    for i, spec in enumerate(runs):
         name, path = spec.split("=", 1)
         pts = val_curve(path)
         m = [p[0] for p in pts]
-        ax_pa.plot(m, [p[1] for p in pts], "o-", label=f"{name} PA")
-        ax_pa.plot(m, [p[3] for p in pts], "x--", label=f"{name} PA (anchored)")
-        ax_gd.plot(m, [p[2] for p in pts], "o-", label=name)
+        colour = f"C{i % 10}"  # one colour per run, the same in both panels
+        ax_pa.plot(m, [p[1] for p in pts], "o-", color=colour, label=f"{name} PA")
+        ax_pa.plot(m, [p[3] for p in pts], "x--", color=colour, label=f"{name} PA (anchored)")
+        ax_gd.plot(m, [p[2] for p in pts], "o-", color=colour, label=name)
     ax_gd.axhline(2.207, color="grey", lw=0.8, ls=":", label="random rotations")
     for ax, ylabel in ((ax_pa, "validation PA %"), (ax_gd, "validation GD rad")):
         ax.set_xlabel("training wall-clock minutes (2 cores)")
