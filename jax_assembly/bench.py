@@ -164,13 +164,15 @@ def _peak_rss_gb(config, B, P):
     return int(out.stdout.strip().splitlines()[-1]) / 1024**2  # ru_maxrss is KiB on Linux
 
 
-def run_benchmarks(quick=False, reps=5, workdir=None, preset=None):
+def run_benchmarks(quick=False, reps=5, workdir=None, preset=None, assignments=()):
     """All measurements as a dict. ``preset`` (a name of :mod:`jax_assembly.presets`) measures
     that configuration's model and point count at its recipes' batch shapes (4 objects x 8
     parts, as the fracture presets train, and 8 x 2, as the mating presets train) instead of
-    the default architecture at 512 points (4 x 8 and 16 x 2)."""
+    the default architecture at 512 points (4 x 8 and 16 x 2). ``assignments`` (``key=value``
+    strings, as ``bin/train --set``) change the measured configuration, e.g.
+    ``("model.fa_width=64",)``; the batch shapes stay."""
     import jax
-    from .config import Config, DataConfig
+    from .config import Config, DataConfig, override
     from .presets import get
 
     if quick:  # the recipe's architecture at the smoke config's sizes: the machinery, compiled fast
@@ -186,6 +188,7 @@ def run_benchmarks(quick=False, reps=5, workdir=None, preset=None):
     else:
         base = Config(name="bench", data=DataConfig(num_points=512, max_parts=8))
         sizes = {"train_8": (4, 8), "train_2": (16, 2), "assemble_P": 8, "thru_B": 16, "rss": (8, 8)}
+    base = override(base, assignments)
     cfg = lambda P: dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=P))
     workdir = workdir or tempfile.mkdtemp(prefix="jax_assembly_bench_")
     res = {
@@ -194,7 +197,9 @@ def run_benchmarks(quick=False, reps=5, workdir=None, preset=None):
                     "devices": [str(d) for d in jax.devices()]},
         "config": {"name": base.name, "encoder": base.model.encoder, "rot_head": base.model.rot_head,
                    "num_points": base.data.num_points, "k": base.model.k,
-                   "feat_dim": base.model.feat_dim, "edge_channels": base.model.edge_channels, "quick": quick},
+                   "feat_dim": base.model.feat_dim, "edge_channels": base.model.edge_channels,
+                   "fa_channels": base.model.fa_channels, "fa_width": base.model.fa_width, "quick": quick,
+                   "overrides": list(assignments)},
         "matmul_peak_gflops_per_s": matmul_peak(512 if quick else 2048),
     }
     B, P = sizes["train_8"]
@@ -244,8 +249,13 @@ def main(argv=None):
     p.add_argument("--out", default="bench.json", help="JSON output path")
     p.add_argument("--preset", default=None,
                    help="measure a named configuration (e.g. mating: the CPU recipe) at its batch shapes")
+    p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
+                   help="change the measured configuration as bin/train --set does, e.g. --set model.fa_width=64")
     args = p.parse_args(argv)
-    res = run_benchmarks(quick=args.quick, reps=args.reps, preset=args.preset)
+    try:
+        res = run_benchmarks(quick=args.quick, reps=args.reps, preset=args.preset, assignments=args.assignments)
+    except (KeyError, ValueError) as e:
+        p.error(str(e).strip('"'))
     res["command"] = "bin/bench " + " ".join(argv if argv is not None else sys.argv[1:])
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)

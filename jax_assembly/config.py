@@ -39,6 +39,8 @@ class ModelConfig:
     frame: str = "pca"               # fa encoder: "pca" (equivariant frame averaging) | "none" (raw coordinates)
     fa_channels: int = 64            # fa encoder: channels of its two edge convolutions
     fa_width: int = 256              # fa encoder: channels of its point-wise layer (pooled by max and mean)
+    fa_mlp: Tuple[int, ...] = ()     # fa encoder: hidden widths of a per-branch MLP on the pooled feature before
+                                     # its read-outs (per part, not per point: cheap capacity); () = linear read-outs
     fa_branches: str = "average"     # fa encoder: "average" the four sign-flip branches (frame averaging) |
                                      # "hypotheses": pose each branch, keep the best-scored (loss.branch trains
                                      # the score); a part its flips map onto itself still gets a pose

@@ -10,7 +10,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def test_bench_quick_writes_valid_json(tmp_path):
     out = tmp_path / "bench.json"
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "bench"), "--quick", "--out", str(out)],
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "bench"), "--quick", "--out", str(out),
+                          "--set", "model.fa_width=12"],
                          capture_output=True, text=True, timeout=900, cwd=str(tmp_path))
     assert res.returncode == 0, res.stderr[-3000:]
     doc = json.load(open(out))
@@ -23,3 +24,11 @@ def test_bench_quick_writes_valid_json(tmp_path):
     assert doc["peak_rss_gb"]["train_step"] > 0 and doc["matmul_peak_gflops_per_s"] > 0
     assert doc["machine"]["backend"] == "cpu" and doc["config"]["quick"] is True and doc["config"]["encoder"] == "fa"
     assert "train step" in res.stdout and "GFLOP/s" in res.stdout
+    # --set changes what is measured, and the JSON says so
+    assert doc["config"]["fa_width"] == 12 and doc["config"]["overrides"] == ["model.fa_width=12"]
+
+
+def test_bench_rejects_an_unknown_key():
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "bench"), "--quick", "--set", "model.no_such=1"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "unknown config key" in res.stderr

@@ -432,6 +432,34 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     np.testing.assert_allclose(np.asarray(out["rot"]), np.asarray(out2["rot"]), atol=1e-6)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fa_mlp_keeps_the_equivariance_and_adds_its_layers(seed):
+    """``model.fa_mlp``: a per-branch MLP on the pooled feature before the read-outs. The
+    rotated part's pose follows a uniformly random rotation, the other parts' poses do not
+    move, and the MLP is in the parameters (counted by hand) and changes the output."""
+    base = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
+                               head_trans="vector", recon=False, adv=False, te=False)
+    cfg = dataclasses.replace(base, fa_mlp=(24, 12))
+    params = ja.init_params(jax.random.PRNGKey(seed), cfg)
+    g = 2 * 16 + 1
+    mlp = params["gen"]["encoder"]["mlp"]
+    assert ja.model.count_params(mlp) == (g * 24 + 24 + 2 * 24) + (24 * 12 + 12 + 2 * 12)
+    assert params["gen"]["encoder"]["to_F"]["w"].shape == (12, 3 * cfg.f)
+    fwd = jax.jit(lambda p: forward(params, p, jnp.ones((2, 3), bool), cfg))
+    pts = _parts(40 + seed)
+    out = fwd(pts)
+    Q = _rot(70 + seed)
+    out_q = fwd(_rotate_part(pts, 1, 2, Q))
+    assert _rel(out_q["rot"][1, 2], out["rot"][1, 2] @ Q.T) <= 1e-3
+    assert _rel(out_q["rot"][1, :2], out["rot"][1, :2]) <= 1e-4 and _rel(out_q["rot"][0], out["rot"][0]) <= 1e-4
+    assert _rel(_assembled_pts(out_q, _rotate_part(pts, 1, 2, Q)), _assembled_pts(out, pts)) <= 1e-3
+    # the MLP is used: zeroing its last layer's LayerNorm scale and shift changes the poses
+    zeroed = jax.tree_util.tree_map(lambda x: x, params)
+    zeroed["gen"]["encoder"]["mlp"][-1]["ln"] = {"gamma": jnp.zeros(12), "beta": jnp.zeros(12)}
+    out_z = forward(zeroed, pts, jnp.ones((2, 3), bool), cfg)
+    assert _rel(out_z["rot"], out["rot"]) > 1e-2
+
+
 @functools.lru_cache(maxsize=None)
 def _context_setup():
     """The recipe's head with ``trans_context=4`` at tiny widths, its context MLP given random

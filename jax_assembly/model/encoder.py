@@ -249,16 +249,38 @@ def _frames(cfg, pts_Nx3):
 
 def fa_encoder_init(key, cfg):
     c, w, f = cfg.fa_channels, cfg.fa_width, cfg.f
-    ks = jax.random.split(key, 6)
+    ks = jax.random.split(key, 7)
     g = 2 * w + 1  # max- and mean-pooled features and the log scale
-    return {
+    params = {
         "edge1": _fa_edge_init(ks[0], 3, c),
         "edge2": _fa_edge_init(ks[1], c, c),
         "point": _scalar_block_init(ks[2], 3 + 2 * c, w),
+    }
+    if cfg.fa_mlp:
+        widths = (g,) + tuple(cfg.fa_mlp)
+        params["mlp"] = [_fa_mlp_layer_init(k, i, o)
+                         for k, i, o in zip(jax.random.split(ks[6], len(cfg.fa_mlp)), widths[:-1], widths[1:])]
+        g = widths[-1]
+    params.update({
         "to_F": _dense_init(ks[3], g, f * 3),
         "to_inv": _dense_init(ks[4], g, f * 3),
         "score": _dense_init(ks[5], g, 1),
-    }
+    })
+    return params
+
+
+def _fa_mlp_layer_init(key, c_in, c_out):
+    p = _dense_init(key, c_in, c_out)
+    p["ln"] = {"gamma": jnp.ones((c_out,), jnp.float32), "beta": jnp.zeros((c_out,), jnp.float32)}
+    return p
+
+
+def _fa_mlp_apply(layers, g):
+    """The per-branch MLP on the pooled feature (``model.fa_mlp``): dense, LayerNorm, leaky ReLU.
+    Inside a branch everything is in the branch's frame, so any map keeps the equivariance."""
+    for p in layers:
+        g = jax.nn.leaky_relu(_layer_norm(g @ p["w"] + p["b"], p["ln"]), 0.2)
+    return g
 
 
 def _fa_branch(params, X_Nx3, idx_Nxk, log_scale):
@@ -284,6 +306,8 @@ def fa_encoder_branches(params, pts_Nx3, cfg):
     idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)
     X = jnp.einsum("ni,dij->dnj", pts_Nx3, frames) / scale                  # D x N x 3
     g = jax.vmap(_fa_branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
+    if "mlp" in params:
+        g = _fa_mlp_apply(params["mlp"], g)
     f = cfg.f
     F_d = (g @ params["to_F"]["w"] + params["to_F"]["b"]).reshape(-1, f, 3)
     F_d = jnp.einsum("dfk,dik->dfi", F_d, frames) * scale                   # rotate back: W(g) @ E_d.T
