@@ -24,7 +24,7 @@ LABELS = {  # run name -> what changed against the mating recipe (docs/results/c
     "lr3e-4": "peak lr 3e-4 (`train.lr=3e-4`)",
     "constant": "constant lr 1e-3 after the warm-up (`train.schedule=constant`)",
     "fa16": "encoder widths 16/64 (`model.fa_channels=16`, `model.fa_width=64`)",
-    "fa16_4k": "encoder widths 16/64, 4000 steps (about the recipe's 2000-step time)",
+    "fa16_4k": "encoder widths 16/64, 4000 steps (`train.steps=4000`)",
     "fa_mlp256": "a per-branch MLP 257 -> 256 -> 256 on the pooled feature (`model.fa_mlp=256,256`)",
 }
 ORDER = list(LABELS)
