@@ -5,15 +5,16 @@ independent surface samplings of every part beat one sampling?
 
 Sampling 0 is what ``bin/eval`` scores (seed 12345). For k = 1..K-1 the same split is opened
 with another seed, and each part's points are brought into sampling 0's input frame of that
-part through the ground truth (as ``bin/eval --stability`` does), so the K inputs show the
-same part in the same pose and differ only in which points were drawn. Combined poses, all
-scored on sampling 0's points:
+part through the ground truth (``jax_assembly.train.evaluate.align_resampled``, as
+``bin/eval --stability`` does), so the K inputs show the same part in the same pose and
+differ only in which points were drawn. Combined poses, all scored on sampling 0's points:
 
 * ``single``: sampling 0 alone (= ``bin/eval``);
 * ``mean``: the chordal mean (``sum_k R_k`` projected onto SO(3)) and the mean translation;
 * ``medoid``: per part, the sampling whose rotation has the smallest summed geodesic distance
   to the other K - 1 (robust to a minority of flipped poses), with its translation.
 """
+import functools
 import json
 import sys
 
@@ -25,8 +26,8 @@ from jax_assembly.metrics import object_metrics
 from jax_assembly.model import forward
 from jax_assembly.train import load_checkpoint
 from jax_assembly.train.data import open_split
+from jax_assembly.train.evaluate import align_resampled
 from jax_assembly._jit import jit
-import functools
 
 
 @functools.partial(jit, static_argnames="config")
@@ -47,17 +48,6 @@ def _project_so3(M):
     return U @ (D[..., :, None] * Vt)
 
 
-def _aligned(a, b):
-    """Sampling b's points of every part of batch a, posed like a's part (matched by GT centroid)."""
-    pts = np.array(a["points"], copy=True)
-    for i in range(a["mask"].shape[0]):
-        valid = np.flatnonzero(b["mask"][i])
-        for p in np.flatnonzero(a["mask"][i]):
-            q = valid[np.argmin(np.linalg.norm(b["trans"][i, valid] - a["trans"][i, p], axis=-1))]
-            pts[i, p] = b["points"][i, q] @ b["rot"][i, q].T @ a["rot"][i, p]
-    return pts
-
-
 def main(run, split, K, out):
     params, config = load_checkpoint(run)
     d = config.data
@@ -72,7 +62,7 @@ def main(run, split, K, out):
         mask = jnp.asarray(a["mask"])
         Rs, ts = [], []
         for k, ds in enumerate(sets):
-            pts = a["points"] if k == 0 else _aligned(a, ds.batch(idx))
+            pts = a["points"] if k == 0 else align_resampled(a, ds.batch(idx))
             R, t = _pose(params, jnp.asarray(pts), mask, config)
             Rs.append(np.asarray(R))
             ts.append(np.asarray(t))

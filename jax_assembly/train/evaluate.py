@@ -18,7 +18,7 @@ from ..metrics import METRIC_NAMES, object_metrics
 from ..model import forward
 
 __all__ = ["evaluate", "summarize", "format_table", "summary_json", "assembly_equivariance", "sampling_stability",
-           "TABLE_COLUMNS"]
+           "align_resampled", "TABLE_COLUMNS"]
 
 # (metric key, column title, scale)
 TABLE_COLUMNS = (
@@ -158,6 +158,22 @@ def assembly_equivariance(params, config: Config, batches: Iterable[dict], seed:
             "others_max": float(others.max()), "num_objects": int(len(own))}
 
 
+def align_resampled(a, b):
+    """Batch ``b``'s points of every part of batch ``a``, posed like ``a``'s part: ``b`` is the
+    same objects sampled again (other points, other input rotations, parts in any order).
+    Parts are matched by their ground-truth centroids; each matched part's points are brought
+    to the canonical orientation through ``b``'s ground truth and into ``a``'s input frame
+    through ``a``'s (``x_b R_b^T R_a``). Padded slots keep ``a``'s points. Returns
+    ``[B, P, N, 3]``."""
+    pts = np.array(a["points"], copy=True)
+    for i in range(np.asarray(a["mask"]).shape[0]):
+        valid = np.flatnonzero(b["mask"][i])
+        for p in np.flatnonzero(a["mask"][i]):
+            q = valid[np.argmin(np.linalg.norm(b["trans"][i, valid] - a["trans"][i, p], axis=-1))]
+            pts[i, p] = b["points"][i, q] @ b["rot"][i, q].T @ a["rot"][i, p]
+    return pts
+
+
 @functools.partial(jit, static_argnames=("config",))
 def _predict_rot(params, points, mask, config):
     return forward(params, points, mask, config.model)["rot"]
@@ -181,14 +197,8 @@ def sampling_stability(params, config: Config, dataset_a, dataset_b, batch_size:
     out = []
     for start in range(0, len(dataset_a), batch_size):
         idx = list(range(start, min(start + batch_size, len(dataset_a))))
-        a, b = dataset_a.batch(idx), dataset_b.batch(idx)
-        pts_b = np.zeros_like(b["points"])
-        for i in range(len(idx)):
-            for p in np.flatnonzero(a["mask"][i]):
-                valid = np.flatnonzero(b["mask"][i])
-                q = valid[np.argmin(np.linalg.norm(b["trans"][i, valid] - a["trans"][i, p], axis=-1))]
-                # canonical (centred) points of the second sampling, posed like sample a's part
-                pts_b[i, p] = b["points"][i, q] @ b["rot"][i, q].T @ a["rot"][i, p]
+        a = dataset_a.batch(idx)
+        pts_b = align_resampled(a, dataset_b.batch(idx))
         Ra = _predict_rot(params, jnp.asarray(a["points"]), jnp.asarray(a["mask"]), config)
         Rb = _predict_rot(params, jnp.asarray(pts_b), jnp.asarray(a["mask"]), config)
         gd = np.asarray(geodesic_distance(Ra, Rb))
