@@ -32,7 +32,8 @@ import jax.numpy as jnp
 
 from . import geometry as g
 
-__all__ = ["PA_THRESHOLD", "euler_deg_diff", "anchor_index", "anchored_poses", "object_metrics", "METRIC_NAMES"]
+__all__ = ["PA_THRESHOLD", "euler_deg_diff", "anchor_index", "anchored_poses", "part_correct", "object_metrics",
+           "METRIC_NAMES"]
 
 PA_THRESHOLD = 0.01
 METRIC_NAMES = ("rmse_r", "mae_r", "gd", "rmse_t", "mae_t", "pa", "cd", "pa_anchored", "gd_anchored",
@@ -81,6 +82,18 @@ def anchored_poses(rot_pred, trans_pred, rot_gt, trans_gt, anchor_B):
     return g.compose_poses(Rc[:, None], tc[:, None], rot_pred, trans_pred)
 
 
+def _correct(posed_pred, posed_gt, pa_threshold):
+    return (g.chamfer_distance(posed_pred, posed_gt) < pa_threshold).astype(jnp.float32)
+
+
+def part_correct(points_BxPxNx3, rot_pred, trans_pred, rot_gt, trans_gt, pa_threshold=PA_THRESHOLD):
+    """``[B, P]`` float: 1 where a part counts as placed for PA (its input points posed with the
+    predicted and with the GT pose are within chamfer ``pa_threshold``), else 0; padded parts
+    are not masked here (``object_metrics``' ``pa`` is the masked mean)."""
+    return _correct(g.apply_pose(rot_pred, trans_pred, points_BxPxNx3), g.apply_pose(rot_gt, trans_gt, points_BxPxNx3),
+                    pa_threshold)
+
+
 def object_metrics(points_BxPxNx3, mask_BxP, rot_pred, trans_pred, rot_gt, trans_gt, pa_threshold=PA_THRESHOLD):
     """All metrics per object: dict of ``[B]`` float32 arrays (keys :data:`METRIC_NAMES`)."""
     mask = mask_BxP.astype(bool)
@@ -93,8 +106,7 @@ def object_metrics(points_BxPxNx3, mask_BxP, rot_pred, trans_pred, rot_gt, trans
     mae_t = jnp.mean(jnp.abs(dt), axis=-1)
     pred = g.apply_pose(rot_pred, trans_pred, points_BxPxNx3)                 # B x P x N x 3
     gt = g.apply_pose(rot_gt, trans_gt, points_BxPxNx3)
-    part_cd = g.chamfer_distance(pred, gt)                              # B x P
-    correct = (part_cd < pa_threshold).astype(jnp.float32)
+    correct = _correct(pred, gt, pa_threshold)
     # shape chamfer: padded parts pushed far away so they never match
     B, P, N, _ = pred.shape
     far = jnp.where(mask[:, :, None, None], 0.0, _FAR)

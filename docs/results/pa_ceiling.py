@@ -47,12 +47,17 @@ def turns():
 S = turns()
 
 
-@jax.jit
-def per_sample(gt_BxPxNx3, mask_BxP):
+def indistinguishable(gt_BxPxNx3, mask_BxP):
+    """``[S, B]`` bool: which candidate turns map each GT-assembled object onto itself (cut faces left out)."""
     W = gt_BxPxNx3.reshape(gt_BxPxNx3.shape[0], -1, 3)
     valid = jnp.repeat(mask_BxP, gt_BxPxNx3.shape[2], axis=1)
     pid = jnp.broadcast_to(jnp.repeat(jnp.arange(gt_BxPxNx3.shape[1]), gt_BxPxNx3.shape[2])[None], valid.shape)
-    whole = losses.self_symmetric(S, W, valid, TOLERANCE, pid)                                      # S x B
+    return losses.self_symmetric(S, W, valid, TOLERANCE, pid)
+
+
+@jax.jit
+def per_sample(gt_BxPxNx3, mask_BxP):
+    whole = indistinguishable(gt_BxPxNx3, mask_BxP)                                                 # S x B
     part = jax.lax.map(lambda g: chamfer_distance(gt_BxPxNx3 @ g.T, gt_BxPxNx3), S) < PA_THRESHOLD   # S x B x P
     n_sym = whole.sum(0)
     return jnp.sum(whole[:, :, None] & part, axis=0) / n_sym[:, None], n_sym

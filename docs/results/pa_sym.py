@@ -20,33 +20,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_assembly import losses
 from jax_assembly._jit import jit
-from jax_assembly.geometry import apply_pose, chamfer_distance
-from jax_assembly.metrics import PA_THRESHOLD
+from jax_assembly.geometry import apply_pose, masked_mean
+from jax_assembly.metrics import part_correct
 from jax_assembly.model import forward
 from jax_assembly.train import load_checkpoint
 from jax_assembly.train.data import open_split
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from pa_ceiling import S, TOLERANCE  # noqa: E402
+from pa_ceiling import S, indistinguishable  # noqa: E402
 
 
 @functools.partial(jit, static_argnames="config")
 def _scores(params, points, mask, rot_gt, trans_gt, config):
     out = forward(params, points, mask, config.model)
-    gt = apply_pose(rot_gt, trans_gt, points)                                          # B x P x N x 3
-    W = gt.reshape(gt.shape[0], -1, 3)
-    valid = jnp.repeat(mask, gt.shape[2], axis=1)
-    pid = jnp.broadcast_to(jnp.repeat(jnp.arange(gt.shape[1]), gt.shape[2])[None], valid.shape)
-    ok_SxB = losses.self_symmetric(S, W, valid, TOLERANCE, pid)
+    ok_SxB = indistinguishable(apply_pose(rot_gt, trans_gt, points), mask)
 
-    def turned_pa(s):
-        R = s @ out["rot"]
-        t = out["trans"] @ s.T
-        correct = chamfer_distance(apply_pose(R, t, points), gt) < PA_THRESHOLD          # B x P
-        m = mask.astype(jnp.float32)
-        return jnp.sum(correct * m, -1) / jnp.maximum(m.sum(-1), 1.0)                   # B
+    def turned_pa(s):  # the whole predicted assembly turned by s about the origin: (s R_i, s t_i)
+        correct = part_correct(points, s @ out["rot"], out["trans"] @ s.T, rot_gt, trans_gt)
+        return masked_mean(correct, mask, axis=-1)                                         # B
 
     pa_SxB = jax.lax.map(turned_pa, S)
     best = jnp.where(ok_SxB, pa_SxB, -1.0)

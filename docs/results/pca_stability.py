@@ -5,9 +5,10 @@ eigenvalues are.
 
     python docs/results/pca_stability.py mating test docs/results/recipe/pca_stability_mating.json
 
-Each part of the split is sampled twice (the loader's seeds 12345 and 54321), both samplings
-are brought to the canonical orientation through the ground truth and centred, and the
-angle between their PCA frames is taken up to the four right-handed sign flips. The
+Each part of the split is sampled twice (the loader's seeds 12345 and 54321), the second
+sampling is brought into the first one's input frame through the ground truth
+(``jax_assembly.train.evaluate.align_resampled``), both are centred, and the angle between
+their PCA frames is taken up to the four right-handed sign flips. The
 eigenvalue gap is ``min(l2 - l1, l3 - l2) / l3`` (ascending eigenvalues of the first
 sampling's second-moment matrix).
 """
@@ -18,13 +19,9 @@ import sys
 import numpy as np
 
 from jax_assembly import presets
-from jax_assembly.geometry import SIGN_FLIPS
+from jax_assembly.geometry import SIGN_FLIPS, pca_frame
 from jax_assembly.train.data import open_split
-
-
-def frame(p):
-    w, E = np.linalg.eigh(p.T @ p / len(p))
-    return w, E * np.sign(np.linalg.det(E))
+from jax_assembly.train.evaluate import align_resampled
 
 
 def main(preset, split, out):
@@ -32,17 +29,19 @@ def main(preset, split, out):
     a, b = open_split(cfg.data, split, seed=12345), open_split(cfg.data, split, seed=54321)
     flips = np.asarray(SIGN_FLIPS)
     per = collections.defaultdict(list)
-    for i in range(len(a)):
-        sa, sb = a.sample(i, 0), b.sample(i, 0)
-        valid_b = np.flatnonzero(sb["mask"])
-        for p in np.flatnonzero(sa["mask"]):
-            q = valid_b[np.argmin(np.linalg.norm(sb["trans"][valid_b] - sa["trans"][p], axis=-1))]
-            pa, pb = sa["points"][p] @ sa["rot"][p].T, sb["points"][q] @ sb["rot"][q].T
-            wa, Ea = frame(pa - pa.mean(0))
-            _, Eb = frame(pb - pb.mean(0))
-            cos = [(np.trace(Ea.T @ (Eb * f)) - 1) / 2 for f in flips]
-            per[str(sa["category"])].append((float(np.arccos(np.clip(max(cos), -1, 1))),
-                                             float(min(wa[1] - wa[0], wa[2] - wa[1]) / wa[2])))
+    for start in range(0, len(a), 16):
+        idx = list(range(start, min(start + 16, len(a))))
+        sa = a.batch(idx)
+        mask = np.asarray(sa["mask"], bool)
+        # both samplings of every part in the first one's input frame, centred
+        both = np.stack([sa["points"], align_resampled(sa, b.batch(idx))])[:, mask]      # 2 x parts x N x 3
+        E, w = (np.asarray(x) for x in pca_frame(both - both.mean(-2, keepdims=True)))
+        cos = (np.einsum("pij,fpij->fp", E[0], E[1][None] * flips[:, None, None, :]) - 1) / 2   # flips x parts
+        angle = np.arccos(np.clip(cos.max(0), -1, 1))
+        gap = np.minimum(w[0, :, 1] - w[0, :, 0], w[0, :, 2] - w[0, :, 1]) / w[0, :, 2]
+        cats = np.repeat(np.asarray(sa["category"]), mask.sum(1))
+        for c, x, y in zip(cats, angle, gap):
+            per[str(c)].append((float(x), float(y)))
     res = {"preset": preset, "split": split, "by_category": {}}
     for c, v in sorted(per.items()):
         v = np.asarray(v)

@@ -21,7 +21,7 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 
-from jax_assembly.geometry import geodesic_distance
+from jax_assembly.geometry import geodesic_distance, nearest_rotation
 from jax_assembly.metrics import object_metrics
 from jax_assembly.model import forward
 from jax_assembly.train import load_checkpoint
@@ -39,13 +39,6 @@ def _pose(params, points, mask, config):
 @jit
 def _score(points, mask, R, t, R_gt, t_gt):
     return object_metrics(points, mask, R, t, R_gt, t_gt)
-
-
-def _project_so3(M):
-    U, _, Vt = np.linalg.svd(M)
-    D = np.ones(M.shape[:-1])
-    D[..., 2] = np.sign(np.linalg.det(U @ Vt))
-    return U @ (D[..., :, None] * Vt)
 
 
 def main(run, split, K, out):
@@ -67,7 +60,7 @@ def main(run, split, K, out):
             Rs.append(np.asarray(R))
             ts.append(np.asarray(t))
         Rs, ts = np.stack(Rs), np.stack(ts)                       # K x B x P x 3 x 3, K x B x P x 3
-        R_mean = _project_so3(Rs.sum(0))
+        R_mean = np.asarray(nearest_rotation(jnp.asarray(Rs.sum(0))))
         gd = np.asarray(geodesic_distance(jnp.asarray(Rs[:, None]), jnp.asarray(Rs[None])))   # K x K x B x P
         pick = gd.sum(1).argmin(0)                                # B x P
         take = lambda x: np.take_along_axis(x, pick[None, ..., None, None] if x.ndim == 5 else pick[None, ..., None], 0)[0]

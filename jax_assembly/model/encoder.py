@@ -220,10 +220,14 @@ def _layer_norm(x, p, eps=1e-5):
     return (x - mean) * jax.lax.rsqrt(var + eps) * p["gamma"] + p["beta"]
 
 
+def _layer_norm_init(c):
+    return {"gamma": jnp.ones((c,), jnp.float32), "beta": jnp.zeros((c,), jnp.float32)}
+
+
 def _fa_edge_init(key, c_in, c_out):
     k1, k2 = jax.random.split(key)
     return {"nbr": _dense_init(k1, c_in, c_out, bias=False), "ctr": _dense_init(k2, c_in, c_out),
-            "ln": {"gamma": jnp.ones((c_out,), jnp.float32), "beta": jnp.zeros((c_out,), jnp.float32)}}
+            "ln": _layer_norm_init(c_out)}
 
 
 def _fa_edge_apply(p, h_NxC, idx_Nxk):
@@ -270,9 +274,7 @@ def fa_encoder_init(key, cfg):
 
 
 def _fa_mlp_layer_init(key, c_in, c_out):
-    p = _dense_init(key, c_in, c_out)
-    p["ln"] = {"gamma": jnp.ones((c_out,), jnp.float32), "beta": jnp.zeros((c_out,), jnp.float32)}
-    return p
+    return dict(_dense_init(key, c_in, c_out), ln=_layer_norm_init(c_out))
 
 
 def _fa_mlp_apply(layers, g):

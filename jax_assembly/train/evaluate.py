@@ -165,13 +165,12 @@ def align_resampled(a, b):
     to the canonical orientation through ``b``'s ground truth and into ``a``'s input frame
     through ``a``'s (``x_b R_b^T R_a``). Padded slots keep ``a``'s points. Returns
     ``[B, P, N, 3]``."""
-    pts = np.array(a["points"], copy=True)
-    for i in range(np.asarray(a["mask"]).shape[0]):
-        valid = np.flatnonzero(b["mask"][i])
-        for p in np.flatnonzero(a["mask"][i]):
-            q = valid[np.argmin(np.linalg.norm(b["trans"][i, valid] - a["trans"][i, p], axis=-1))]
-            pts[i, p] = b["points"][i, q] @ b["rot"][i, q].T @ a["rot"][i, p]
-    return pts
+    a_mask, b_mask = np.asarray(a["mask"], bool), np.asarray(b["mask"], bool)
+    d_BxPxQ = np.linalg.norm(np.asarray(a["trans"])[:, :, None] - np.asarray(b["trans"])[:, None], axis=-1)
+    q_BxP = np.argmin(np.where(b_mask[:, None, :], d_BxPxQ, np.inf), axis=-1)
+    take = lambda x: np.take_along_axis(np.asarray(x), q_BxP.reshape(q_BxP.shape + (1,) * (np.ndim(x) - 2)), axis=1)
+    moved = np.einsum("bpnj,bpkj,bpkl->bpnl", take(b["points"]), take(b["rot"]), np.asarray(a["rot"]))
+    return np.where(a_mask[:, :, None, None], moved, a["points"]).astype(np.asarray(a["points"]).dtype)
 
 
 @functools.partial(jit, static_argnames=("config",))
