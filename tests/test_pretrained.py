@@ -99,17 +99,17 @@ def test_shipped_mating_model_is_far_from_chance_on_held_out_samples():
     assert m["pa"] >= MIN_PA, m
 
 
-FRACTURE_MAX_GD = 2.10               # the shipped model: 2.04 rad on these samples; the paper-architecture one 2.13
+FRACTURE_MAX_GD = 2.10               # the shipped model: 1.98 rad on these samples; the one before it 2.04; the paper-architecture one 2.13
 
 
 def test_shipped_fracture_model_is_better_than_chance_on_held_out_samples():
     """28 test-split samples of 2..8 pieces stored with the checkpoint. The fracture model is
-    far from the goal (test PA 3.0 %), so what is checked is where it beats chance: rotations
+    far from the goal (test PA 4.5 %), so what is checked is where it beats chance: rotations
     (GD below random rotations by a margin) and translations (RMSE(T) below putting every piece
-    at the object's centre: 18.5e-2 against 18.8e-2 here, so only a sanity check). The shipped
+    at the object's centre: 18.3e-2 against 18.8e-2 here, so only a sanity check). The shipped
     model before the recipe (the paper's architecture after 250 steps: GD 2.13 rad, RMSE(T)
-    19.4e-2) fails both. PA is not asserted: 3.4 % on these samples against 1.8 % for random
-    rotations is within noise."""
+    19.4e-2) fails both. PA is not asserted: 5.0 % on these samples against 1.8 % for random
+    rotations rests on too few pieces."""
     s, m, centre = _score_shipped("fracture")
     assert s["mask"].sum(1).max() > 2  # multi-part samples
     assert m["gd"] < FRACTURE_MAX_GD < CHANCE_GD, m
