@@ -1,0 +1,32 @@
+"""Ship a recipe run as the package's `mating` or `fracture` checkpoint, with 2 held-out test
+samples per category on which tests/test_pretrained.py checks the model against chance.
+
+    python scripts/ship_recipe.py mating runs/mating_v3 docs/results/mating/mating_v3.test.json "COMMAND"
+"""
+import sys
+
+import numpy as np
+
+from jax_assembly.train.checkpoint import load_checkpoint
+from jax_assembly.train.data import open_split
+from jax_assembly.train.export import export_checkpoint
+
+
+def main(name, workdir, results_json, command):
+    _, config = load_checkpoint(workdir)
+    ds = open_split(config.data, "test", seed=2024, rotation="so3")
+    picked, seen = [], {}
+    for i, rec in enumerate(ds.records):
+        if seen.get(rec.category, 0) < 2:
+            seen[rec.category] = seen.get(rec.category, 0) + 1
+            picked.append(i)
+    samples = ds.batch(np.array(picked), epoch=0)
+    note = ("Trained with the CPU recipe (frame-averaged encoder, no part correlation, SVD rotation head, "
+            "equivariant translation, translation distance loss) at 512 points per part; see the README's "
+            "learning section. `samples.npz` holds 2 held-out test "
+            "samples per category for the shipped-weights test.")
+    print(export_checkpoint(workdir, name, command, results_json=results_json, note=note, samples=samples))
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
