@@ -89,5 +89,8 @@ def main(checkpoint="mating", split="test", out=None):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     a = sys.argv[1:]
     main(a[0] if a else "mating", a[1] if len(a) > 1 else "test", a[2] if len(a) > 2 else None)

@@ -16,7 +16,7 @@ import os
 import sys
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -27,7 +27,7 @@ from jax_assembly.model.encoder import vn_edge_backbone  # noqa: E402
 from jax_assembly.model.core import model_config  # noqa: E402
 from jax_assembly.train import load_checkpoint  # noqa: E402
 from jax_assembly.train.data import eval_batches, open_split  # noqa: E402
-from jax_assembly.train.evaluate import _equivariance_errors  # noqa: E402
+from jax_assembly.train.evaluate import equivariance_errors  # noqa: E402
 
 
 def cast(tree, dtype):
@@ -56,7 +56,7 @@ def main():
     for i, b in enumerate(eval_batches(ds, config.data.eval_batch_size)()):
         arrays = {k: np.asarray(b[k]) for k in ("points", "mask", "rot", "trans")}
         Q = np.asarray(random_rotation(jax.random.fold_in(key, i), (arrays["points"].shape[0],)), np.float32)
-        own, _ = _equivariance_errors(p32, cast(arrays, jnp.float32), jnp.asarray(Q), config)
+        own, _ = equivariance_errors(p32, cast(arrays, jnp.float32), jnp.asarray(Q), config)
         batches.append((arrays, Q))
         rows += [(float(own[j]), i, j) for j in range(len(own)) if arrays["mask"][j].any()]
     rows.sort(reverse=True)
@@ -65,7 +65,7 @@ def main():
     for e32, i, j in rows[: args.worst]:
         arrays, Q = batches[i]
         one = {k: v[j: j + 1] for k, v in arrays.items()}
-        e64, _ = _equivariance_errors(p64, cast(one, jnp.float64), jnp.asarray(Q[j: j + 1], jnp.float64), config)
+        e64, _ = equivariance_errors(p64, cast(one, jnp.float64), jnp.asarray(Q[j: j + 1], jnp.float64), config)
         # the encoder's inputs exactly as the measurement builds them: rotate about the
         # centroid, then the forward pass centres each part
         pts = jnp.asarray(arrays["points"][j, 0], jnp.float32)

@@ -80,5 +80,8 @@ def main(checkpoint, split="val", out=None, taus=(0.03, 0.05), lams=(0.0, 0.02, 
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     a = sys.argv[1:]
     main(a[0], a[1] if len(a) > 1 else "val", a[2] if len(a) > 2 else None)

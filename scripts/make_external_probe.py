@@ -59,4 +59,7 @@ def main(root):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(sys.argv[1] if len(sys.argv) > 1 else "data/external")

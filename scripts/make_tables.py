@@ -1,14 +1,21 @@
 #!/usr/bin/env python3
-"""Markdown tables (and training-curve plots) from docs/results/*.json, as pasted into the README.
+"""Markdown tables of the archived 250-step runs with the paper's architecture
+(docs/results/archive/paper_250/), as in docs/research/paper-architecture-250-steps.md.
 
-    python scripts/make_tables.py > docs/results/tables.md
+    python scripts/make_tables.py --out docs/results/archive/paper_250/tables.md
+    python scripts/make_tables.py perf          # the Performance table from docs/results/bench/bench_paper.json
+
+``--plots`` also redraws sample_efficiency.png and every run's ``*.curves.png`` in the data
+folder; without it nothing but ``--out`` (or stdout) is written.
 """
 import json
 import os
 import sys
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(REPO, "docs", "results")
+HERE = os.path.join(RESULTS, "archive", "paper_250")  # the data folder (--data)
+sys.path.insert(0, REPO)
 
 from jax_assembly.train.evaluate import TABLE_COLUMNS  # noqa: E402
 
@@ -20,10 +27,11 @@ def load(name):
     return json.load(open(path)) if os.path.exists(path) else None
 
 
-def train_record(name):
-    """(steps trained, wall minutes of training) from the run's metrics.jsonl: the train
-    records' times only (validation records carry their own evaluation time)."""
-    path = os.path.join(HERE, f"{name}.metrics.jsonl")
+def train_record(name, folder=None):
+    """(steps trained, wall minutes of training) from ``<folder>/<name>.metrics.jsonl`` (folder:
+    the data folder): the train records' times only (validation records carry their own
+    evaluation time)."""
+    path = os.path.join(folder or HERE, f"{name}.metrics.jsonl")
     if not os.path.exists(path):
         return None, None
     recs = [json.loads(l) for l in open(path) if l.strip()]
@@ -77,7 +85,7 @@ def equivariance(rows, title):
 RELEASE = {"per_part_8": 0.50, "per_part_32": 0.81, "forward_32": 12.2}
 
 
-def perf_table(path=os.path.join(HERE, "bench.json")):
+def perf_table(path=os.path.join(RESULTS, "bench", "bench_paper.json")):
     if not os.path.exists(path):
         return ""
     b = json.load(open(path))
@@ -116,7 +124,7 @@ def sample_name(base, k):
     return base if k == SAMPLE_K[-1] else f"{base}_k{k}"
 
 
-def sample_efficiency(title, plot=os.path.join(HERE, "sample_efficiency.png")):
+def sample_efficiency(title, plot=None):
     models = [("ours (MLP head)", "mating"), ("baseline (DGCNN)", "mating_baseline")]
     cols = ["PA %", "GD rad", "RMSE(T) x1e-2", "CD x1e-3"]
     out = [f"**{title}**", "", "| model | training objects | evaluated step | " + " | ".join(cols) + " |",
@@ -130,7 +138,7 @@ def sample_efficiency(title, plot=os.path.join(HERE, "sample_efficiency.png")):
             t = res["table"]["overall"]
             series.setdefault(label, []).append((k, t))
             out.append(f"| {label} | {k} | {evaluated_step(res)} | " + " | ".join(f"{t[c]:.2f}" for c in cols) + " |")
-    if series:
+    if series and plot:
         from matplotlib.figure import Figure
         fig = Figure(figsize=(8, 3))
         for ax, col in zip(fig.subplots(1, 3), ["PA %", "GD rad", "CD x1e-3"]):
@@ -153,27 +161,52 @@ def curves(names):
                                  keys=["loss", "loss/rot", "loss/trans", "pa", "gd", "rmse_t"])
 
 
-if __name__ == "__main__":
-    if sys.argv[1:] == ["perf"]:
-        print(perf_table())
-        sys.exit()
+def tables(plots=False):
     main_rows = lambda b: [("ours (paper: MLP rotation head)", b), ("non-equivariant baseline (DGCNN)", f"{b}_baseline")]
-    print(table(main_rows("mating"), "Synthetic two-part mating (validation, full SO(3) input rotations)"))
-    print(table(main_rows("fracture"), "Synthetic multi-part fracture, 2..8 pieces (validation, full SO(3))"))
-    print(table([("ours", "mating"), ("w/o Corr", "mating_no_corr"), ("w/o TE", "mating_no_te"),
-                 ("w/o Adv", "mating_no_adv")], "Ablations, synthetic two-part mating (validation, full SO(3))"))
-    print(table([("ours", "fracture"), ("w/o Corr", "fracture_no_corr"), ("w/o TE", "fracture_no_te"),
-                 ("w/o Adv", "fracture_no_adv")], "Ablations, synthetic multi-part fracture (validation, full SO(3))"))
-    for b in ("mating", "fracture"):
-        print(per_category(b, f"Per category, {b}, ours (MLP head)"))
-    print(table([("ours (VN head), tested under z rotations", "zrot_vnhead.z"),
-                 ("ours (VN head), tested under SO(3)", "zrot_vnhead"),
-                 ("baseline, tested under z rotations", "zrot_baseline.z"),
-                 ("baseline, tested under SO(3)", "zrot_baseline")],
-                "Trained with rotations about z only (mating)"))
-    print(equivariance([("ours, MLP head (paper), mating", "mating"), ("ours, MLP head (paper), fracture", "fracture"),
-                        ("ours, VN head, mating (trained with z rotations)", "zrot_vnhead"),
-                        ("baseline, mating (trained with z rotations)", "zrot_baseline")],
-                       "Equivariance error of the trained models (displacement of assembled points, unit-size objects)"))
-    print(sample_efficiency("Sample efficiency, mating: trained on the first K of the 224 training objects (all 8 cuts of each)"))
-    curves([f[: -len(".metrics.jsonl")] for f in sorted(os.listdir(HERE)) if f.endswith(".metrics.jsonl")])
+    parts = [
+        table(main_rows("mating"), "Synthetic two-part mating (validation, full SO(3) input rotations)"),
+        table(main_rows("fracture"), "Synthetic multi-part fracture, 2..8 pieces (validation, full SO(3))"),
+        table([("ours", "mating"), ("w/o Corr", "mating_no_corr"), ("w/o TE", "mating_no_te"),
+               ("w/o Adv", "mating_no_adv")], "Ablations, synthetic two-part mating (validation, full SO(3))"),
+        table([("ours", "fracture"), ("w/o Corr", "fracture_no_corr"), ("w/o TE", "fracture_no_te"),
+               ("w/o Adv", "fracture_no_adv")], "Ablations, synthetic multi-part fracture (validation, full SO(3))"),
+        *(per_category(b, f"Per category, {b}, ours (MLP head)") for b in ("mating", "fracture")),
+        table([("ours (VN head), tested under z rotations", "zrot_vnhead.z"),
+               ("ours (VN head), tested under SO(3)", "zrot_vnhead"),
+               ("baseline, tested under z rotations", "zrot_baseline.z"),
+               ("baseline, tested under SO(3)", "zrot_baseline")],
+              "Trained with rotations about z only (mating)"),
+        equivariance([("ours, MLP head (paper), mating", "mating"), ("ours, MLP head (paper), fracture", "fracture"),
+                      ("ours, VN head, mating (trained with z rotations)", "zrot_vnhead"),
+                      ("baseline, mating (trained with z rotations)", "zrot_baseline")],
+                     "Equivariance error of the trained models (displacement of assembled points, unit-size objects)"),
+        sample_efficiency("Sample efficiency, mating: trained on the first K of the 224 training objects (all 8 cuts "
+                          "of each)", plot=os.path.join(HERE, "sample_efficiency.png") if plots else None),
+    ]
+    if plots:
+        curves([f[: -len(".metrics.jsonl")] for f in sorted(os.listdir(HERE)) if f.endswith(".metrics.jsonl")])
+    return "\n".join(parts)
+
+
+def main(argv=None):
+    global HERE
+    import argparse
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", nargs="?", default="tables", choices=("tables", "perf"))
+    ap.add_argument("--data", default=HERE, help="folder of the runs' JSON and metrics.jsonl (default: %(default)s)")
+    ap.add_argument("--bench", default=os.path.join(RESULTS, "bench", "bench_paper.json"), help="bench JSON for 'perf'")
+    ap.add_argument("--out", help="write the Markdown here (default: stdout)")
+    ap.add_argument("--plots", action="store_true", help="also redraw the PNGs in the data folder")
+    args = ap.parse_args(argv)
+    HERE = args.data
+    text = perf_table(args.bench) if args.what == "perf" else tables(plots=args.plots)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+        print(f"wrote {args.out}")
+    else:
+        print(text)
+
+
+if __name__ == "__main__":
+    main()

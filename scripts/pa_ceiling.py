@@ -93,4 +93,7 @@ def main(out, split="test", preset="mating"):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(*(sys.argv[1:] or ["pa_ceiling.json"]))

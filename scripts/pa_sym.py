@@ -20,12 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_assembly._jit import jit
+import jax_assembly as ja
 from jax_assembly.geometry import apply_pose, masked_mean
 from jax_assembly.metrics import part_correct
 from jax_assembly.model import forward
 from jax_assembly.train import load_checkpoint
 from jax_assembly.train.data import open_split
+
+# jax.jit with the XLA options of ja.assemble's own compilation (the public ja.compiler_options)
+jit = functools.partial(jax.jit, compiler_options=ja.compiler_options())
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from pa_ceiling import S, indistinguishable  # noqa: E402
@@ -77,4 +80,7 @@ def main(run, split, out):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(*sys.argv[1:4])

@@ -47,4 +47,7 @@ def main(out, runs):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(sys.argv[1], sys.argv[2:])

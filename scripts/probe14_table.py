@@ -10,9 +10,10 @@ import json
 import os
 import sys
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(HERE))
-from make_tables import train_record  # noqa: E402  (scripts/make_tables.py)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from make_tables import RESULTS, train_record  # noqa: E402  (scripts/make_tables.py)
+
+HERE = os.path.join(RESULTS, "capacity")
 COLS = ["PA %", "GD rad", "RMSE(T) x1e-2", "PA* %", "GD* rad"]
 LABELS = {  # run name -> what changed against the mating recipe (scripts/probe14.sh NAME ...)
     "recipe": "the mating recipe",
@@ -36,9 +37,12 @@ def main():
     names = [os.path.basename(p)[len("probe14_"):-len(".json")] for p in glob.glob(os.path.join(HERE, "probe14_*.json"))]
     for name in sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n)):
         t = json.load(open(os.path.join(HERE, f"probe14_{name}.json")))["table"]["overall"]
-        steps, mins = train_record(f"capacity/probe14_{name}")
+        steps, mins = train_record(f"probe14_{name}", HERE)
         print(f"| {LABELS.get(name, name)} | {steps} | {mins:.0f} | " + " | ".join(f"{t[c]:.2f}" for c in COLS) + " |")
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main()

@@ -4,12 +4,12 @@
 # change, trained for the same 300 steps and evaluated on fresh samples and rotations of the
 # same objects (4 repeats) with the stability figure. Resumable: finished runs are skipped.
 set -uo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/.."
 STEPS=${STEPS:-300}
 source scripts/probe_run.sh
 # the probe config these rows were measured with (before the translation changes)
 BASE="--set data.num_points=256 --set model.fa_channels=64 --set model.fa_width=256 --set model.corr=True --set loss.trans_dist=0"
-run() { local name=$1; shift; probe_run probe300 "$name" "$STEPS" $BASE "$@"; }
+run() { local name=$1; shift; probe_run probe/probe300 "$name" "$STEPS" $BASE "$@"; }
 VN="--set model.encoder=vn --set model.rot_head=vn_svd --set model.head_trans=vector"
 run recipe
 run vn_svd $VN

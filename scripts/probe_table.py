@@ -1,6 +1,9 @@
 """Markdown table of the probe candidates (docs/results/probe/probe300/*.json, written by
 scripts/probe_queue.sh, or docs/results/probe/translation/*.json, written by
-scripts/probe_translation.sh): fresh-sample GD, PA, RMSE(T) and the stability figure."""
+scripts/probe_translation.sh): fresh-sample GD, PA, RMSE(T) and the stability figure.
+
+    python scripts/probe_table.py [docs/results/probe/probe300 | docs/results/probe/translation]
+"""
 import json
 import sys
 from pathlib import Path
@@ -24,4 +27,7 @@ def main(folder="docs/results/probe/probe300"):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(*sys.argv[1:])

@@ -6,10 +6,10 @@
 # the same objects (4 repeats) with the stability figure; the last row is the probe as it is now
 # at its full 1000 steps. Resumable: finished runs are skipped.
 set -uo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/.."
 OLD="--set model.corr=True --set loss.trans_dist=0"
 source scripts/probe_run.sh
-run() { probe_run probe_translation "$@"; }  # name, steps, --set overrides...
+run() { probe_run probe/translation "$@"; }  # name, steps, --set overrides...
 run n512_base 300 $OLD
 run n512_canon_sg 300 $OLD --set model.head_trans=canonical
 run n512_headnorm_none 300 $OLD --set model.head_norm=none

@@ -6,10 +6,12 @@
 """
 import json
 import os
+import sys
 
-from make_tables import train_record
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from make_tables import RESULTS, train_record  # noqa: E402  (scripts/make_tables.py)
 
-HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "recipe_table")
+HERE = os.path.join(RESULTS, "recipe_table")
 ROWS = [
     ("recipe", "the recipe (`configs/mating.py`)"),
     ("sym_part", "recipe, `loss.symmetric=part` (first, absolute symmetry threshold)"),
@@ -34,7 +36,7 @@ def main():
         if not os.path.exists(path):
             continue
         t = json.load(open(path))["table"]["overall"]
-        _, minutes = train_record(f"recipe_table/{name}")
+        _, minutes = train_record(name, HERE)
         recs = [json.loads(line) for line in open(os.path.join(HERE, f"{name}.metrics.jsonl")) if line.strip()]
         val = {r["step"]: 100 * r["pa"] for r in recs if r["split"] == "val"}
         vals = " / ".join(f"{val[s]:.1f}" for s in sorted(val))
@@ -42,4 +44,7 @@ def main():
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main()

@@ -7,7 +7,7 @@
 # evaluated on the test split. Resumable: finished rows are skipped.
 #   nohup scripts/recipe_table.sh > runs/recipe_table.log 2>&1 &
 set -uo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/.."
 PY=${PY:-python}
 OUT=docs/results/recipe_table
 STEPS=${STEPS:-2000}

@@ -65,4 +65,7 @@ def main(preset="fracture", out=None, split="test"):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(*sys.argv[1:])

@@ -86,6 +86,9 @@ def main(checkpoint="mating", split="val", K=4, out=None, batch=8):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     a = sys.argv[1:]
     main(a[0] if a else "mating", a[1] if len(a) > 1 else "val", int(a[2]) if len(a) > 2 else 4,
          a[3] if len(a) > 3 else None)

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The exact commands behind docs/results/*.json. Runs one training at a time (2 cores),
+# The exact commands behind docs/results/archive/paper_250/*.json. Runs one training at a time (2 cores),
 # each resumable: rerunning this script continues unfinished runs and skips finished ones.
 #   nohup scripts/run_queue.sh > runs/queue.log 2>&1 &
 set -uo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/.."
 PY=${PY:-python}
-OUT=docs/results
+OUT=docs/results/archive/paper_250
 
 EVAL_FLAGS=${EVAL_FLAGS:-}
 STEPS=${STEPS:-250}  # the common step budget of every row of the main table
@@ -39,7 +39,7 @@ for name in zrot_vnhead zrot_baseline; do
 done
 
 # performance figures of the README (a quiet machine: nothing else running)
-[ -f "$OUT/bench.json" ] || $PY bin/bench --out "$OUT/bench.json" > runs/bench.log 2>&1
+[ -f docs/results/bench/bench_paper.json ] || $PY bin/bench --out docs/results/bench/bench_paper.json > runs/bench.log 2>&1
 
 # ablations (mating; the "ours" row is the mating run above, same budget)
 run mating_no_corr configs/no_corr.py:mating_paper "$STEPS"

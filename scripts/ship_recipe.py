@@ -29,4 +29,7 @@ def main(name, workdir, results_json, command):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(*sys.argv[1:])

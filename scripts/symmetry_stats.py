@@ -64,4 +64,7 @@ def main(out):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(sys.argv[1] if len(sys.argv) > 1 else "symmetry_stats.json")

@@ -55,4 +55,7 @@ def main(checkpoint="mating", out=None, split="test"):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(*sys.argv[1:])

@@ -18,16 +18,20 @@ import functools
 import json
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jax_assembly as ja
 from jax_assembly.geometry import geodesic_distance, nearest_rotation
 from jax_assembly.metrics import object_metrics
 from jax_assembly.model import forward
 from jax_assembly.train import load_checkpoint
 from jax_assembly.train.data import open_split
 from jax_assembly.train.evaluate import align_resampled
-from jax_assembly._jit import jit
+
+# jax.jit with the XLA options of ja.assemble's own compilation (the public ja.compiler_options)
+jit = functools.partial(jax.jit, compiler_options=ja.compiler_options())
 
 
 @functools.partial(jit, static_argnames="config")
@@ -83,4 +87,7 @@ def main(run, split, K, out):
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        raise SystemExit(0)
     main(sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4])

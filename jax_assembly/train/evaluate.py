@@ -17,8 +17,8 @@ from ..geometry import apply_pose
 from ..metrics import METRIC_NAMES, object_metrics
 from ..model import forward
 
-__all__ = ["evaluate", "summarize", "format_table", "summary_json", "assembly_equivariance", "sampling_stability",
-           "align_resampled", "TABLE_COLUMNS"]
+__all__ = ["evaluate", "summarize", "format_table", "summary_json", "assembly_equivariance", "equivariance_errors",
+           "sampling_stability", "align_resampled", "TABLE_COLUMNS"]
 
 # (metric key, column title, scale)
 TABLE_COLUMNS = (
@@ -118,7 +118,7 @@ def summary_json(summary: dict) -> str:
 
 
 @functools.partial(jit, static_argnames=("config",))
-def _equivariance_errors(params, batch, Q_Bx3x3, config):
+def equivariance_errors(params, batch, Q_Bx3x3, config):
     """Rotate part 0 of every object about its centroid by ``Q``; return the mean
     displacement of its assembled points (``[B]``) and the largest displacement of any
     other part's assembled points (``[B]``)."""
@@ -135,6 +135,9 @@ def _equivariance_errors(params, batch, Q_Bx3x3, config):
     return own, others
 
 
+_equivariance_errors = equivariance_errors  # the name it had before it was public
+
+
 def assembly_equivariance(params, config: Config, batches: Iterable[dict], seed: int = 0) -> dict:
     """How far the assembly moves when one input part is rotated (Haar-random, per object).
 
@@ -149,7 +152,7 @@ def assembly_equivariance(params, config: Config, batches: Iterable[dict], seed:
     for i, batch in enumerate(batches):
         arrays = batch_arrays(batch, optional=False)
         Q = random_rotation(jax.random.fold_in(key, i), (arrays["points"].shape[0],))
-        o, x = _equivariance_errors(params, arrays, Q, config)
+        o, x = equivariance_errors(params, arrays, Q, config)
         keep = np.asarray(batch["mask"]).any(axis=1)
         own.append(np.asarray(o)[keep])
         others.append(np.asarray(x)[keep])

@@ -1,0 +1,127 @@
+"""The study scripts under ``scripts/`` are code: each answers ``--help`` (which runs its
+imports), the table and plot scripts run on the committed results, every shell script parses,
+and none reaches into a private name of the package.
+
+All Python scripts run in one child process (one jax import for all of them, and no script's
+settings leak into the test process); the whole file takes a few seconds.
+"""
+import ast
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCRIPTS = ROOT / "scripts"
+PY_SCRIPTS = sorted(p.name for p in SCRIPTS.glob("*.py"))
+SH_SCRIPTS = sorted(p.name for p in SCRIPTS.glob("*.sh"))
+
+# name, script, arguments ({tmp} is a scratch folder): tiny real inputs, the committed results
+RUNS = [
+    ("make_tables", "make_tables.py", ["--out", "{tmp}/tables.md"]),
+    ("make_tables_perf", "make_tables.py", ["perf", "--out", "{tmp}/perf.md"]),
+    ("probe_table", "probe_table.py", ["docs/results/probe/probe300"]),
+    ("probe_table_translation", "probe_table.py", ["docs/results/probe/translation"]),
+    ("probe14_table", "probe14_table.py", []),
+    ("recipe_table", "recipe_table.py", []),
+    ("plot_wallclock", "plot_wallclock.py",
+     ["{tmp}/curves.png", "shipped=docs/results/shipped/mating/mating_24k.metrics.jsonl"]),
+    ("neighbor_max_ab", "neighbor_max_ab.py", ["--points", "16", "--k", "4", "--channels", "4", "--batch", "2",
+                                               "--reps", "1"]),
+]
+
+DRIVER = r"""
+import contextlib, io, json, os, runpy, sys, traceback
+import jax  # first, so that no script's environment settings change the others' jax
+scripts, jobs = sys.argv[1], json.loads(sys.argv[2])
+sys.path.insert(0, scripts)
+results = {}
+for name, script, args in jobs:
+    out = io.StringIO()
+    sys.argv = [os.path.join(scripts, script), *args]
+    code = 0
+    try:
+        with contextlib.redirect_stdout(out):
+            runpy.run_path(sys.argv[0], run_name="__main__")
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except Exception:
+        code, out = 1, io.StringIO(out.getvalue() + traceback.format_exc())
+    results[name] = {"code": code, "stdout": out.getvalue()}
+print("RESULTS" + json.dumps(results))
+"""
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("scripts")
+    jobs = [(f"help:{s}", s, ["--help"]) for s in PY_SCRIPTS]
+    jobs += [(n, s, [a.format(tmp=tmp) for a in args]) for n, s, args in RUNS]
+    env = dict(os.environ, MPLBACKEND="Agg", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", DRIVER, str(SCRIPTS), json.dumps(jobs)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert "RESULTS" in proc.stdout, proc.stderr[-3000:]
+    return json.loads(proc.stdout.split("RESULTS", 1)[1]), tmp
+
+
+def test_the_scripts_folder_is_what_is_listed():
+    assert len(PY_SCRIPTS) >= 19 and len(SH_SCRIPTS) >= 6
+    assert not list((ROOT / "docs" / "results").rglob("*.py")), "scripts belong in scripts/"
+
+
+@pytest.mark.parametrize("script", PY_SCRIPTS)
+def test_help(runs, script):
+    r = runs[0][f"help:{script}"]
+    assert r["code"] == 0, r["stdout"][-2000:]
+    assert "python scripts/" in r["stdout"] or "usage:" in r["stdout"], r["stdout"][:500]
+
+
+@pytest.mark.parametrize("script", SH_SCRIPTS)
+def test_shell_scripts_parse(script):
+    proc = subprocess.run(["bash", "-n", str(SCRIPTS / script)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.parametrize("script", PY_SCRIPTS)
+def test_only_the_public_api(script):
+    """No ``jax_assembly._module`` and no ``_name`` imported from the package."""
+    tree = ast.parse((SCRIPTS / script).read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jax_assembly"):
+            assert not any(part.startswith("_") for part in node.module.split(".")), node.module
+            assert not any(a.name.startswith("_") for a in node.names), [a.name for a in node.names]
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("jax_assembly"):
+                    assert not any(part.startswith("_") for part in a.name.split(".")), a.name
+
+
+def test_make_tables_reproduces_its_committed_file(runs):
+    results, tmp = runs
+    assert results["make_tables"]["code"] == 0, results["make_tables"]["stdout"][-2000:]
+    committed = ROOT / "docs" / "results" / "archive" / "paper_250" / "tables.md"
+    assert (tmp / "tables.md").read_text() == committed.read_text()
+    assert results["make_tables_perf"]["code"] == 0, results["make_tables_perf"]["stdout"][-2000:]
+    assert "| training step" in (tmp / "perf.md").read_text()
+
+
+@pytest.mark.parametrize("name, rows", [("probe_table", 15), ("probe_table_translation", 8), ("probe14_table", 11),
+                                        ("recipe_table", 11)])
+def test_tables_from_the_committed_results(runs, name, rows):
+    r = runs[0][name]
+    assert r["code"] == 0, r["stdout"][-2000:]
+    lines = [line for line in r["stdout"].splitlines() if line.startswith("| ") and not line.startswith("|---")]
+    assert len(lines) == rows + 1  # the header and one row per run
+
+
+def test_plot_and_ab(runs):
+    results, tmp = runs
+    assert results["plot_wallclock"]["code"] == 0, results["plot_wallclock"]["stdout"][-2000:]
+    assert (tmp / "curves.png").stat().st_size > 1000
+    r = results["neighbor_max_ab"]
+    assert r["code"] == 0, r["stdout"][-2000:]
+    doc = json.loads(r["stdout"].strip().splitlines()[-1])
+    assert doc["max_grad_diff"] < 1e-5 and doc["neighbor_max"]["grad"] > 0
