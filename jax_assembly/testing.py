@@ -8,7 +8,8 @@ import numpy as np
 from ._jit import jit
 from .geometry import random_rotation
 
-__all__ = ["rotate_vectors", "equivariance_error", "invariance_error", "assert_equivariant", "assert_invariant"]
+__all__ = ["rotate_vectors", "equivariance_error", "invariance_error", "assert_equivariant", "assert_invariant",
+           "rigid_fit"]
 
 
 def rotate_vectors(x_xCx3, Q_3x3):
@@ -64,3 +65,25 @@ def assert_equivariant(fn, x_xCx3, key, num_rotations=4, atol=1e-5):
 def assert_invariant(fn, x_xCx3, key, num_rotations=4, atol=1e-5):
     """Assert ``fn(Q x) == fn(x)`` within ``atol`` for Haar-random ``Q``; returns the worst error."""
     return _check(invariance_error, fn, x_xCx3, key, num_rotations, atol, "invariance")
+
+
+def rigid_fit(a_Nx3, b_Nx3):
+    """The rigid motion closest to mapping points ``a`` onto corresponding points ``b``
+    (least squares, proper rotation, no scaling; float64): ``(G [3, 3], g [3], rms)`` with
+    ``b ~ a @ G.T + g`` and ``rms`` the root-mean-square distance left.
+
+    Examples:
+        >>> import numpy as np
+        >>> a = np.random.default_rng(0).normal(size=(10, 3))
+        >>> G, g, rms = rigid_fit(a, a[:, [1, 0, 2]] * [1, 1, -1] + 5.0)  # a turn about z, a shift
+        >>> bool(rms < 1e-12), np.round(g, 6).tolist()
+        (True, [5.0, 5.0, 5.0])
+    """
+    a, b = np.asarray(a_Nx3, np.float64), np.asarray(b_Nx3, np.float64)
+    ca, cb = a.mean(0), b.mean(0)
+    U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
+    d = np.sign(np.linalg.det(U @ Vt))
+    G = U @ np.diag([1.0, 1.0, d]) @ Vt
+    g = cb - G @ ca
+    rms = float(np.sqrt(np.mean(np.sum((a @ G.T + g - b) ** 2, axis=1))))
+    return G, g, rms

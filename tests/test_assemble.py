@@ -3,6 +3,7 @@ import json
 import os
 
 import jax
+import chex
 import numpy as np
 import pytest
 import trimesh
@@ -23,19 +24,24 @@ def ckpt(tmp_path_factory):
     return path
 
 
-def _write_fragments(folder, scale=1.0, seed=0, spread=1.0):
+def _write_fragments(folder, scale=1.0, seed=0, spread=1.0, truth=None):
     """A box cut into 3 slabs, each moved to a random pose (offsets times ``spread``); one
-    slab saved as points."""
+    slab saved as points. ``truth``: a dict that receives each file's ``(Q, offset, (x0, x1))``:
+    the motion of the unit-size box's slab ``x0 <= x <= x1`` to the file's points
+    ``(Q x + offset) * scale``."""
     rng = np.random.default_rng(seed)
     os.makedirs(folder, exist_ok=True)
-    box = trimesh.creation.box((1.0, 0.4, 0.3))
+    box = trimesh.creation.box(BOX)
     cuts = [-0.5, -0.1, 0.2, 0.5]
     names = []
     for i in range(3):
         piece = trimesh.intersections.slice_mesh_plane(box, [1, 0, 0], [cuts[i], 0, 0], cap=True)
         piece = trimesh.intersections.slice_mesh_plane(piece, [-1, 0, 0], [cuts[i + 1], 0, 0], cap=True)
         R = Rotation.random(random_state=rng).as_matrix()
-        v = (piece.vertices @ R.T + spread * rng.normal(size=3)) * scale
+        offset = spread * rng.normal(size=3)
+        v = (piece.vertices @ R.T + offset) * scale
+        if truth is not None:
+            truth[("a_piece.obj", "b_piece.obj", "c_points.npy")[i]] = (R, offset, cuts[i:i + 2])
         if i == 2:
             pts = trimesh.Trimesh(v, piece.faces).sample(300, seed=1)
             np.save(os.path.join(folder, "c_points.npy"), pts)
@@ -69,6 +75,93 @@ def test_assemble_writes_all_outputs_and_poses_reproduce_the_mesh(tmp_path, ckpt
     R, t = np.array(doc["poses"]["c_points.npy"]["R"]), np.array(doc["poses"]["c_points.npy"]["t"])
     cloud = trimesh.load(os.path.join(out, "assembled_points.ply"))
     np.testing.assert_allclose(np.asarray(cloud.vertices), pts @ R.T + t, atol=1e-4)
+
+
+BOX = np.array([1.0, 0.4, 0.3])
+
+
+def _slab_surface_distance(p, x0, x1):
+    """Distance of points to the surface of the slab ``x0 <= x <= x1`` of the centred box
+    of sides :data:`BOX`."""
+    lo, hi = np.array([x0, -BOX[1] / 2, -BOX[2] / 2]), np.array([x1, BOX[1] / 2, BOX[2] / 2])
+    excess = np.abs(p - (lo + hi) / 2) - (hi - lo) / 2
+    outside = np.linalg.norm(np.maximum(excess, 0.0), axis=-1)
+    return np.where(np.all(excess <= 0, axis=-1), -np.max(excess, axis=-1), outside)
+
+
+def _oracle(truth, fset, G, g):
+    """A stand-in for ``ja.assemble`` that returns the true poses of the normalised points
+    (the assembled box moved as a whole by ``(G, g)``, input units): for a file whose points
+    are ``v = (Q x + o) s0``, the pose ``x_in -> G (Q^T x_in - s0 Q^T o) + g`` in input
+    units, expressed for normalised points ``(v - c) / s``."""
+    P = len(fset.names)
+
+    def assemble(params, pts, mask, config):
+        chex.assert_shape(pts, (config.data.max_parts, config.data.num_points, 3))
+        assert np.asarray(mask).tolist() == [True] * P + [False] * (config.data.max_parts - P)
+        R = np.tile(np.eye(3), (config.data.max_parts, 1, 1))
+        t = np.zeros((config.data.max_parts, 3))
+        for i, name in enumerate(fset.names):
+            Q, o, s0, slab = truth[name]
+            R[i] = G @ Q.T
+            t_in = G @ (-s0 * Q.T @ o) + g
+            t[i] = (R[i] @ fset.center + t_in - fset.center) / fset.scale
+            # the points it was given are the file's, normalised by (c, s): its pose puts them on the box
+            on_box = ((np.asarray(pts[i], np.float64) @ R[i].T + t[i]) * fset.scale + fset.center - g) @ G / s0
+            assert _slab_surface_distance(on_box, *slab).max() < 1e-5, name
+        # the normalised object is about the size of the training objects (largest side 1)
+        assert 0.5 < fset.scale / truth[fset.names[0]][2] < 2
+        return R.astype(np.float32), t.astype(np.float32)
+    return assemble
+
+
+@pytest.mark.parametrize("units", [1.0, 1000.0])
+def test_assemble_puts_a_known_object_back_together_in_input_units(tmp_path, ckpt, monkeypatch, units):
+    """The model replaced by one returning the true poses: the files bin/assemble writes
+    (assembled.ply of the meshes, assembled_points.ply of the point cloud, poses.json) hold
+    the box, whole, at its true size in the input units, up to one rigid motion."""
+    from jax_assembly.fragments import load_fragment_set
+    from jax_assembly.testing import rigid_fit
+    frag, out = str(tmp_path / "frags"), str(tmp_path / "out")
+    truth = {}
+    names = _write_fragments(frag, scale=units, spread=3.0, truth=truth)
+    truth = {k: (Q, o, units, slab) for k, (Q, o, slab) in truth.items()}
+    fset = load_fragment_set(frag)
+    G = Rotation.from_rotvec([0.3, -1.2, 0.5]).as_matrix()
+    g = np.array([0.7, -0.2, 0.4]) * units
+    monkeypatch.setattr(ja, "assemble", _oracle(truth, fset, G, g))
+    assemble_main([frag, "--checkpoint", ckpt, "--out", out, "--no-picture"])
+    doc = json.load(open(os.path.join(out, "poses.json")))
+    assert sorted(doc["poses"]) == sorted(names) and doc["units"] == "input"
+    # where every file's points belong on the unit box (inverting how they were written), in input units
+    box, written, from_json = [], [], []
+    meshes = [n for n in sorted(names) if n.endswith(".obj")]
+    mesh_out = trimesh.load(os.path.join(out, "assembled.ply"), process=False).vertices
+    cloud_out = np.asarray(trimesh.load(os.path.join(out, "assembled_points.ply")).vertices)
+    start = 0
+    for name in sorted(names):
+        v = (np.load(os.path.join(frag, name)) if name.endswith(".npy")
+             else trimesh.load(os.path.join(frag, name), process=False).vertices)
+        Q, o, s0, _ = truth[name]
+        box.append(units * ((v / s0 - o) @ Q))
+        if name in meshes:
+            written.append(mesh_out[start:start + len(v)])
+            start += len(v)
+        else:
+            written.append(cloud_out)
+        R, t = np.array(doc["poses"][name]["R"]), np.array(doc["poses"][name]["t"])
+        from_json.append(v @ R.T + t)
+    assert start == len(mesh_out)
+    box, written, from_json = (np.concatenate(a) for a in (box, written, from_json))
+    # the written files are at most float32 (assembled.ply), hence a tolerance relative to the size
+    size = units * 1.0
+    for got in (written, from_json):
+        _, _, rms = rigid_fit(box, got)
+        assert rms < 1e-5 * size, rms
+    # and that motion is the oracle's own: nothing else was done to the assembly
+    G_fit, g_fit, _ = rigid_fit(box, from_json)
+    chex.assert_trees_all_close(G_fit, G, atol=1e-6)
+    chex.assert_trees_all_close(g_fit, g, atol=1e-6 * size)
 
 
 def test_poses_are_in_input_units(tmp_path, ckpt):
