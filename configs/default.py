@@ -1,4 +1,4 @@
-"""`bin/train --config configs/default.py`: see jax_assembly.presets.default."""
+"""`bin/train --config configs/default.py`, or by name `bin/train --config default`: runtime and result in jax_assembly.presets.default."""
 from jax_assembly import presets
 
 

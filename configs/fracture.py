@@ -1,4 +1,4 @@
-"""`bin/train --config configs/fracture.py`: see jax_assembly.presets.fracture."""
+"""`bin/train --config configs/fracture.py`, or by name `bin/train --config fracture`: runtime and result in jax_assembly.presets.fracture."""
 from jax_assembly import presets
 
 

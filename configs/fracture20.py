@@ -1,4 +1,4 @@
-"""`bin/train --config configs/fracture20.py`: see jax_assembly.presets.fracture20."""
+"""`bin/train --config configs/fracture20.py`, or by name `bin/train --config fracture20`: runtime and result in jax_assembly.presets.fracture20."""
 from jax_assembly import presets
 
 

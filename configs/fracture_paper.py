@@ -1,4 +1,4 @@
-"""`bin/train --config configs/fracture_paper.py`: the paper's architecture, see jax_assembly.presets.fracture_paper."""
+"""`bin/train --config configs/fracture_paper.py`, or by name `bin/train --config fracture_paper`: the paper's architecture, runtime and result in jax_assembly.presets.fracture_paper."""
 from jax_assembly import presets
 
 

@@ -1,4 +1,4 @@
-"""`bin/train --config configs/mating.py`: see jax_assembly.presets.mating."""
+"""`bin/train --config configs/mating.py`, or by name `bin/train --config mating`: runtime and result in jax_assembly.presets.mating."""
 from jax_assembly import presets
 
 

@@ -1,4 +1,4 @@
-"""`bin/train --config configs/mating_paper.py`: the paper's architecture, see jax_assembly.presets.mating_paper."""
+"""`bin/train --config configs/mating_paper.py`, or by name `bin/train --config mating_paper`: the paper's architecture, runtime and result in jax_assembly.presets.mating_paper."""
 from jax_assembly import presets
 
 

@@ -1,8 +1,13 @@
-"""`bin/train --config configs/no_adv.py[:BASE]` (BASE: mating_paper (default) or fracture_paper; the
-CPU recipe presets already train without it):
-see jax_assembly.presets.ablation."""
+"""`bin/train --config configs/no_adv.py[:BASE]`, or by name `bin/train --config no_adv[:BASE]`: the
+paper's "w/o Adv" ablation (no adversarial loss).
+
+Default BASE: mating_paper (jax_assembly.presets.ablation_base: the CPU recipe `mating` where it has
+what the ablation removes, else the paper's `mating_paper`). Other bases: fracture_paper (the recipe
+presets already train without it: naming one is an error). Runtime and result: see
+jax_assembly.presets.ablation.
+"""
 from jax_assembly import presets
 
 
-def get_config(base="mating_paper"):
+def get_config(base=None):
     return presets.ablation(base, "no_adv")

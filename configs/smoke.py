@@ -1,4 +1,4 @@
-"""`bin/train --config configs/smoke.py`: see jax_assembly.presets.smoke."""
+"""`bin/train --config configs/smoke.py`, or by name `bin/train --config smoke`: runtime and result in jax_assembly.presets.smoke."""
 from jax_assembly import presets
 
 

@@ -8,7 +8,8 @@ import logging
 import os
 import sys
 
-__all__ = ["setup_runtime", "resolve_config", "train_main", "eval_main", "assemble_main", "make_data_main"]
+__all__ = ["setup_runtime", "is_preset_name", "resolve_config", "train_main", "eval_main", "assemble_main",
+           "make_data_main"]
 
 
 def setup_runtime(cache_dir: str | None = None):
@@ -20,15 +21,37 @@ def setup_runtime(cache_dir: str | None = None):
     logging.getLogger("absl").setLevel(logging.ERROR)
 
 
+def is_preset_name(spec: str) -> bool:
+    """Whether a ``--config`` value names a preset (``mating``, ``no_te:fracture_paper``)
+    rather than a file: no ``.py``, no path separator, and no such file here."""
+    head = spec.partition(":")[0]
+    return not head.endswith(".py") and os.sep not in head and "/" not in head and not os.path.isfile(head)
+
+
 def resolve_config(config_path: str | None, assignments, seed: int | None = None):
-    """Config file (or the embedded default), then ``--set`` overrides, then ``--seed``."""
+    """Config file or preset name (or the embedded default), then ``--set`` overrides, then
+    ``--seed``. A name (``--config mating``) needs no repository checkout: it is looked up in
+    :mod:`jax_assembly.presets` (:func:`jax_assembly.presets.from_spec`)."""
     from .config import load_config_file, override
-    from .presets import default_config
-    config = load_config_file(config_path) if config_path else default_config()
+    from .presets import default_config, from_spec
+    if config_path and is_preset_name(config_path):
+        config = from_spec(config_path)
+    else:
+        config = load_config_file(config_path) if config_path else default_config()
     config = override(config, assignments or [])
     if seed is not None:
         config = dataclasses.replace(config, train=dataclasses.replace(config.train, seed=seed))
     return config
+
+
+def _portable(path):
+    """A path for a results file: relative to the working directory when it lies below it (so
+    that committed results name no machine's folders), else absolute; a shipped name as is."""
+    if not path or not os.path.exists(path):
+        return path
+    full = os.path.abspath(path)
+    rel = os.path.relpath(full)
+    return full if rel.startswith(os.pardir) else rel
 
 
 def _die(msg: str):
@@ -40,17 +63,23 @@ def train_main(argv=None):
     p = argparse.ArgumentParser(prog="bin/train", description="Train the SE(3)-equivariant assembly model. "
                                 "With no arguments: the embedded default (small synthetic mating benchmark, "
                                 "generated on first use), ending with the results table.")
-    p.add_argument("--config", help="Python config file with get_config(); 'file.py:arg' passes arg")
+    p.add_argument("--config", help="a preset name (mating, fracture, mating_paper, probe, no_te:fracture_paper, "
+                   "...; see jax_assembly.presets) or a Python config file with get_config(); 'file.py:arg' passes arg")
     p.add_argument("--workdir", help="run directory (default: runs/<config name>); an existing run resumes")
     p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config entry, e.g. --set train.steps=100 --set model.rot_head=vn")
     p.add_argument("--seed", type=int, help="training seed (train.seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     args = p.parse_args(argv)
     try:
         config = resolve_config(args.config, args.assignments, args.seed)
     except (KeyError, ValueError, FileNotFoundError, AttributeError, TypeError) as e:
         _die(str(e).strip('"'))
+    if args.print_config:
+        from .config import to_json
+        print(to_json(config))
+        return
     setup_runtime()
     from .train import train
     from .train.data import DatasetBatchSource, ensure_benchmark, eval_batches, open_split
@@ -114,9 +143,9 @@ def eval_main(argv=None):
     summary = summarize(result)
     from .train.checkpoint import resolve_checkpoint_dir
     step_dir = resolve_checkpoint_dir(args.workdir)
-    summary["meta"] = {"checkpoint": os.path.abspath(args.workdir), "checkpoint_dir": step_dir,
+    summary["meta"] = {"checkpoint": _portable(args.workdir), "checkpoint_dir": _portable(step_dir),
                        "split": args.split, "rotation": rotation,
-                       "data": os.path.abspath(d.root), "subset": d.subset_name, "rot_head": config.model.rot_head,
+                       "data": _portable(d.root), "subset": d.subset_name, "rot_head": config.model.rot_head,
                        "encoder": config.model.encoder}
     if args.equivariance:
         from .train.evaluate import assembly_equivariance
@@ -149,20 +178,52 @@ def eval_main(argv=None):
         print(f"rendered {min(args.render, len(ds))} samples to {rdir}")
 
 
+def write_example(spec: str, out: str | None = None):
+    """Write a stored held-out test sample of a shipped checkpoint (``NAME[:I]``) as one
+    ``.npy`` point file per part, each part in its random input pose, for ``bin/assemble``.
+    Returns the folder and the checkpoint name."""
+    import numpy as np
+    from .pretrained import pretrained_path
+    name, _, index = spec.partition(":")
+    i = int(index or 0)
+    samples = np.load(os.path.join(os.path.dirname(pretrained_path(name)), "samples.npz"))
+    if not 0 <= i < len(samples["points"]):
+        raise IndexError(f"{name} stores samples 0..{len(samples['points']) - 1}, not {i}")
+    folder = (os.path.normpath(out).rstrip(os.sep) + "_input") if out else f"example_{name}_{i}"
+    os.makedirs(folder, exist_ok=True)
+    parts = samples["points"][i][samples["mask"][i]]
+    for k, pts in enumerate(parts):
+        np.save(os.path.join(folder, f"part_{k}.npy"), pts)
+    print(f"wrote {len(parts)} parts of stored test sample {i} of {name!r} ({samples['category'][i]}) to {folder}")
+    return folder, name
+
+
 def assemble_main(argv=None):
     p = argparse.ArgumentParser(
         prog="bin/assemble",
         description="Assemble a folder of fragment meshes (obj/ply/stl/off/glb) or point clouds (ply/xyz/npy/csv), "
                     "each in any pose and units. Writes the assembled mesh (parts coloured), each fragment's pose "
                     "in the input units (poses.json) and a before/after picture.")
-    p.add_argument("fragments", help="folder of fragment files")
+    p.add_argument("fragments", nargs="?", help="folder of fragment files")
+    p.add_argument("--example", metavar="NAME[:I]",
+                   help="instead of a folder: held-out test sample I (default 0; 2 per category are stored) of the "
+                   "shipped checkpoint NAME (mating or fracture), written first as point files to "
+                   "example_NAME_I/ (or --out's folder + '_input'), then assembled with that checkpoint")
     p.add_argument("--checkpoint", help="run directory, checkpoint directory or shipped name "
                    "(default: 'mating' for two fragments, else 'fracture')")
     p.add_argument("--out", help="output folder (default: <fragments>_assembled)")
     p.add_argument("--seed", type=int, default=0, help="surface-sampling seed")
     p.add_argument("--no-picture", action="store_true", help="skip the before/after PNG")
     args = p.parse_args(argv)
+    if (args.fragments is None) == (args.example is None):
+        p.error("give a folder of fragments or --example NAME[:I], not both")
     from .fragments import AssemblyInputError, assemble_fragments, load_fragment_set, write_outputs
+    if args.example:
+        try:
+            args.fragments, name = write_example(args.example, args.out)
+        except (FileNotFoundError, ValueError, IndexError) as e:
+            _die(str(e))
+        args.checkpoint = args.checkpoint or name
     try:
         fset = load_fragment_set(args.fragments)
     except AssemblyInputError as e:

@@ -3,7 +3,17 @@ the paper's ablations, a non-equivariant baseline, the overfit probe and a tiny 
 around these, so the same names work with ``bin/train --config configs/NAME.py`` and
 in code (``presets.get("mating")``).
 
-Budgets are sized for a 2-core CPU; see the README for what each reaches.
+Budgets are sized for a 2-core CPU. Each preset's docstring gives its expected training time
+on the 2-core development machine (no GPU) and what it reaches, with the results file that
+backs the figure (docs/results/, measured on generator 1.2's test split unless said);
+``bin/train --config NAME`` runs a preset by name, from any directory.
+
+The ablations (``no_corr``, ``no_te``, ``no_adv``, ``baseline``) follow one rule for their
+default base (:func:`ablation_base`): the CPU recipe ``mating`` where the recipe has what the
+ablation removes, else the paper's architecture ``mating_paper``. The recipe keeps its
+equivariance, so ``baseline`` ablates ``mating``; it has no part correlation, translation
+embedding or adversarial loss, so ``no_corr``, ``no_te`` and ``no_adv`` ablate
+``mating_paper``. ``NAME:BASE`` (``no_te:fracture_paper``) names another base.
 """
 from __future__ import annotations
 
@@ -11,8 +21,9 @@ import dataclasses
 
 from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
 
-__all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "RECIPE_LOSS", "PAPER_MODEL", "default", "mating", "fracture", "fracture20",
-           "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "get"]
+__all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "RECIPE_LOSS", "PAPER_MODEL", "default", "mating",
+           "fracture", "fracture20", "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "ablation_base",
+           "get", "from_spec"]
 
 ABLATIONS = ("no_corr", "no_te", "no_adv", "baseline")
 MATING_STEPS = 24000
@@ -62,34 +73,60 @@ def _benchmark(name, task, max_parts, batch_size, cuts_per_shape, model, steps) 
 
 
 def mating() -> Config:
-    """Synthetic two-part mating (NSM-style heightfield cuts), the CPU recipe."""
+    """Synthetic two-part mating (NSM-style heightfield cuts), the CPU recipe.
+
+    Expected: 24000 steps, about 92 minutes of training at 0.23 s per step on 2 cores (data
+    generation, about 5 minutes, on first use). This is the run shipped as ``mating``: test PA
+    21.8 %, PA* 34.5 %, GD 1.73 rad (docs/results/shipped/mating/mating_24k.test.json)."""
     return _benchmark("mating", "mating", 2, 8, 8, RECIPE_MODEL, steps=MATING_STEPS)
 
 
 def fracture() -> Config:
-    """Synthetic multi-part fractures, 2..8 pieces (the public release's protocol), the CPU recipe."""
+    """Synthetic multi-part fractures, 2..8 pieces (the public release's protocol), the CPU recipe.
+
+    Expected: 4500 steps at about 0.8 s per step on 2 cores, about an hour. From scratch it
+    does not learn at this budget (2000 steps: test PA 0.8 %, chance 0.6 %;
+    docs/results/fracture/fracture_v3.test.json). The shipped ``fracture`` model is this preset
+    at encoder widths 16/64, warm-started from a mating run (``train.init_from``), 5000 steps
+    at peak lr 3e-4, 25 minutes: test PA 4.5 % (docs/results/shipped/fracture/); its command
+    is in jax_assembly/pretrained/fracture/README.md."""
     return _benchmark("fracture", "fracture", 8, 4, 8, RECIPE_MODEL, steps=FRACTURE_STEPS)
 
 
 def fracture20() -> Config:
-    """Synthetic multi-part fractures, 2..20 pieces (the Breaking Bad benchmark's protocol)."""
+    """Synthetic multi-part fractures, 2..20 pieces (the Breaking Bad benchmark's protocol).
+
+    Expected: not measured (no run of it was made); batch 2 of up to 20 parts, so a step costs
+    about what a fracture step does."""
     c = _replace(fracture(), data=dict(min_parts=2, max_parts=20, batch_size=2, subset="fracture20"))
     return dataclasses.replace(c, name="fracture20")
 
 
 def mating_paper() -> Config:
-    """Two-part mating with the paper's architecture (VN-DGCNN, MLP regressor) at the release's widths."""
+    """Two-part mating with the paper's architecture (VN-DGCNN, MLP regressor) at the release's widths.
+
+    Expected: 6000 steps at 3-4.5 s per step on 2 cores, 5-7 hours; not run to the end. At
+    250 steps it is at chance (validation GD 2.21 rad, PA 0.7 %;
+    docs/results/archive/paper_250/mating.json)."""
     return _benchmark("mating_paper", "mating", 2, 16, 8, PAPER_MODEL, steps=6000)
 
 
 def fracture_paper() -> Config:
-    """Multi-part fractures (2..8) with the paper's architecture at the release's widths."""
+    """Multi-part fractures (2..8) with the paper's architecture at the release's widths.
+
+    Expected: 6000 steps at about 3 s per step on 2 cores, about 5 hours; not run to the end.
+    At 250 steps it is at chance (validation GD 2.17 rad, PA 0.5 %;
+    docs/results/archive/paper_250/fracture.json)."""
     return _benchmark("fracture_paper", "fracture", 8, 4, 8, PAPER_MODEL, steps=6000)
 
 
 def default() -> Config:
     """The embedded default of ``bin/train``: a small mating run that finishes, data
-    generation included, in <= 20 minutes on a 2-core laptop."""
+    generation included, in <= 20 minutes on a 2-core laptop.
+
+    Expected: 600 steps of the recipe at 256 points (about 0.2 s per step on 2 cores, a few
+    minutes) after about half a minute of data generation. It shows the whole pipeline and is
+    far too short to assemble held-out objects."""
     c = mating()
     return dataclasses.replace(
         _replace(c, data=dict(num_shapes=56, cuts_per_shape=4, subset="mating_small", num_points=256, batch_size=8),
@@ -104,7 +141,9 @@ def default_config() -> Config:
 
 
 def smoke() -> Config:
-    """Tiny everything, for tests: a few seconds per step budget on 2 cores."""
+    """Tiny everything, for tests: a few seconds per step budget on 2 cores.
+
+    Expected: 4 steps, seconds; the numbers mean nothing."""
     model = ModelConfig(k=6, edge_channels=4, feat_dim=8, regressor_widths=(32, 16), head_hidden=16,
                         vn_head_channels=(8, 4), recon_points=16, recon_widths=(16,), disc_widths=(8, 16),
                         disc_points=64, dgcnn_channels=8)
@@ -125,6 +164,9 @@ def probe() -> Config:
 
     ``--set data.root=R --set data.subset=S --set data.generate=False`` runs it on the train
     split of any Breaking-Bad-layout folder instead.
+
+    Expected: 1000 steps, 4-6 minutes on 2 cores; on fresh samples and rotations of its two
+    objects GD 0.10 rad, PA 100 % (docs/results/probe/translation/n512_nocorr_tdist_1000.json).
     """
     model = RECIPE_MODEL
     return Config(
@@ -138,9 +180,25 @@ def probe() -> Config:
     )
 
 
-def ablation(base: str, which: str) -> Config:
+def ablation_base(which: str) -> str:
+    """The default base of an ablation: ``mating`` (the CPU recipe) where the recipe has what
+    ``which`` removes, else ``mating_paper``. ``baseline`` -> ``mating``; ``no_corr``,
+    ``no_te``, ``no_adv`` -> ``mating_paper`` (the recipe trains without all three)."""
+    if which not in ABLATIONS:
+        raise ValueError(f"unknown ablation {which!r}; expected one of {ABLATIONS}")
+    flag = {"no_corr": "corr", "no_te": "te", "no_adv": "adv"}.get(which)
+    return "mating_paper" if flag and not getattr(RECIPE_MODEL, flag) else "mating"
+
+
+def ablation(base: str | None, which: str) -> Config:
     """The paper's ablations (``no_corr``, ``no_te``, ``no_adv``) or the non-equivariant
-    ``baseline`` (plain DGCNN encoder) of a named base config."""
+    ``baseline`` (the recipe's encoder on raw coordinates, or a plain DGCNN for the paper's
+    VN-DGCNN) of a named base config; ``base=None``: :func:`ablation_base`.
+
+    Expected: the base's runtime; ``baseline`` steps run about 3x faster than the recipe's
+    and it stays at chance (2000 steps: test PA 0.3 %,
+    docs/results/recipe_table/baseline.test.json)."""
+    base = base or ablation_base(which)
     c = get(base)
     changes = {
         "no_corr": dict(corr=False),
@@ -157,13 +215,25 @@ def ablation(base: str, which: str) -> Config:
         raise ValueError(f"{which} of {base!r} changes nothing: {base} already has model.{flag}=False "
                          f"(the CPU recipe has no part correlation, translation embedding or adversarial loss); "
                          f"ablate a *_paper preset, "
-                         f"e.g. configs/{which}.py:{base.split('_')[0]}_paper")
+                         f"e.g. --config {which}:{base.split('_')[0]}_paper")
     return dataclasses.replace(_replace(c, model=changes[which]), name=f"{c.name}_{which}")
 
 
 _BASES = {"default": default, "mating": mating, "fracture": fracture, "fracture20": fracture20, "smoke": smoke,
           "probe": probe, "mating_paper": mating_paper, "fracture_paper": fracture_paper}
 NAMES = tuple(_BASES)
+
+
+def from_spec(spec: str) -> Config:
+    """A preset from a command-line name: ``NAME`` (``mating``, ``mating_paper_no_te``, or an
+    ablation alone, ``no_te``, on its default base) or ``ABLATION:BASE`` (``no_te:fracture_paper``),
+    as ``bin/train --config`` takes it."""
+    name, _, base = spec.partition(":")
+    if name in ABLATIONS:
+        return ablation(base or None, name)
+    if base:
+        raise KeyError(f"{spec!r}: only an ablation ({', '.join(ABLATIONS)}) takes a ':BASE'")
+    return get(name)
 
 
 def get(name: str) -> Config:
@@ -173,4 +243,5 @@ def get(name: str) -> Config:
     for which in ABLATIONS:
         if name.endswith("_" + which) and name[: -len(which) - 1] in _BASES:
             return ablation(name[: -len(which) - 1], which)
-    raise KeyError(f"unknown preset {name!r}; expected one of {NAMES} or <base>_<{'|'.join(ABLATIONS)}>")
+    raise KeyError(f"unknown preset {name!r}; expected one of {NAMES}, <base>_<{'|'.join(ABLATIONS)}> or "
+                   f"<{'|'.join(ABLATIONS)}>[:<base>] (a config file's path ends in .py)")

@@ -115,3 +115,33 @@ def test_console_scripts_are_installed_and_point_at_the_cli():
         assert callable(e.load())
     res = subprocess.run(["jax-assembly-make-data", "--help"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "--task" in res.stdout
+
+
+def test_config_by_name_from_the_installed_script_outside_the_repository(tmp_path):
+    import shutil
+    exe = shutil.which("jax-assembly-train") or os.path.join(os.path.dirname(sys.executable), "jax-assembly-train")
+    if not os.path.isfile(exe):
+        pytest.skip("console scripts not installed")
+    proc = subprocess.run([exe, "--config", "mating", "--set", "train.steps=12", "--print-config"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["name"] == "mating" and doc["train"]["steps"] == 12 and doc["model"]["encoder"] == "fa"
+    proc = subprocess.run([exe, "--config", "no_such_preset"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and "unknown preset 'no_such_preset'" in proc.stderr
+
+
+def test_assemble_a_stored_example_without_a_folder(tmp_path, capsys, monkeypatch):
+    from jax_assembly.cli import assemble_main
+    monkeypatch.chdir(tmp_path)
+    assemble_main(["--example", "mating:1", "--no-picture"])
+    out = capsys.readouterr().out
+    assert "wrote 2 parts of stored test sample 1 of 'mating'" in out and "checkpoint 'mating'" in out
+    assert sorted(os.listdir(tmp_path / "example_mating_1")) == ["part_0.npy", "part_1.npy"]
+    poses = json.load(open(tmp_path / "example_mating_1_assembled" / "poses.json"))
+    assert len(json.dumps(poses)) > 0 and "part_0.npy" in json.dumps(poses)
+    with pytest.raises(SystemExit):
+        assemble_main(["--example", "mating:99", "--no-picture"])
+    with pytest.raises(SystemExit):
+        assemble_main([])  # neither a folder nor --example

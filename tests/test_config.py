@@ -58,3 +58,55 @@ def test_default_config_is_static_for_jit():
     c = default_config()
     f = jax.jit(lambda x, config: x * config.model.k, static_argnames="config")
     assert int(f(1, config=c)) == c.model.k
+
+
+def test_ablation_defaults_follow_one_rule():
+    # the recipe keeps its equivariance, so `baseline` ablates it; it has no correlation,
+    # translation embedding or adversarial loss, so those three ablate the paper's architecture
+    assert presets.ablation_base("baseline") == "mating"
+    for which in ("no_corr", "no_te", "no_adv"):
+        assert presets.ablation_base(which) == "mating_paper"
+        flag = {"no_corr": "corr", "no_te": "te", "no_adv": "adv"}[which]
+        assert getattr(presets.RECIPE_MODEL, flag) is False and getattr(presets.PAPER_MODEL, flag) is True
+    for which in presets.ABLATIONS:
+        c = load_config_file(os.path.join(ROOT, "configs", f"{which}.py"))
+        assert c == presets.ablation(None, which) == presets.from_spec(which)
+        assert c.name == f"{presets.ablation_base(which)}_{which}"
+    with pytest.raises(ValueError, match="unknown ablation"):
+        presets.ablation_base("no_such")
+
+
+def test_preset_names_match_the_config_files():
+    for f in os.listdir(os.path.join(ROOT, "configs")):
+        if f.endswith(".py"):
+            assert load_config_file(os.path.join(ROOT, "configs", f)) == presets.from_spec(f[:-3]), f
+    assert presets.from_spec("no_te:fracture_paper") == load_config_file(
+        os.path.join(ROOT, "configs", "no_te.py:fracture_paper"))
+    assert presets.from_spec("mating_paper_no_adv").model.adv is False
+    with pytest.raises(KeyError, match="unknown preset 'nope'"):
+        presets.from_spec("nope")
+    with pytest.raises(KeyError, match="only an ablation"):
+        presets.from_spec("mating:fracture")
+    with pytest.raises(ValueError, match="changes nothing"):
+        presets.from_spec("no_corr:mating")
+
+
+def test_every_preset_states_its_runtime_and_result():
+    for fn in (presets.default, presets.mating, presets.fracture, presets.fracture20, presets.mating_paper,
+               presets.fracture_paper, presets.smoke, presets.probe, presets.ablation):
+        assert "Expected:" in fn.__doc__, fn.__name__
+
+
+def test_config_by_name_from_any_directory(tmp_path, monkeypatch):
+    from jax_assembly.cli import is_preset_name, resolve_config
+    monkeypatch.chdir(tmp_path)  # no configs/ folder here
+    assert resolve_config("mating", []) == presets.get("mating")
+    c = resolve_config("no_te:fracture_paper", ["train.steps=7"], seed=3)
+    assert (c.name, c.train.steps, c.train.seed, c.model.te) == ("fracture_paper_no_te", 7, 3, False)
+    assert is_preset_name("mating") and is_preset_name("no_corr:fracture_paper")
+    assert not is_preset_name("configs/mating.py") and not is_preset_name("my.py:arg")
+    (tmp_path / "mine.py").write_text("from jax_assembly import presets\n\n\ndef get_config():\n"
+                                      "    return presets.get('smoke')\n")
+    assert resolve_config("mine.py", []) == presets.get("smoke")  # a file still works
+    with pytest.raises(FileNotFoundError):
+        resolve_config("nope.py", [])
