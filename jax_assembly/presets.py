@@ -37,7 +37,7 @@ def _replace(config: Config, **sections) -> Config:
 RECIPE_MODEL = ModelConfig(encoder="fa", k=16, feat_dim=64, fa_channels=32, fa_width=128, rot_head="vn_svd",
                            head_trans="vector", vn_head_channels=(64, 32), corr=False, te=False,
                            te_frame="assembled", adv=False, recon=False)
-"""The architecture that learns on a CPU (see the README's learning section): the frame-averaged
+"""The architecture that learns on a CPU (see docs/model.md and docs/research/probe.md): the frame-averaged
 point encoder, an equivariant SVD rotation head whose translation is an equivariant vector, at
 512 points per part and widths 32/128 (the probe's candidate "more points at fewer channels"),
 without the paper's part correlation (on the probe it passes on only 4 vectors of each part's

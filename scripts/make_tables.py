@@ -80,8 +80,8 @@ def equivariance(rows, title):
 
 
 # the public PyTorch release on this machine kind: its own VN_DGCNN(512) + Ori_Regressor(512)
-# modules, torch CPU with 2 threads, 512 points, k = 20, median of 3 steps (see the README's
-# performance section for how they were measured)
+# modules, torch CPU with 2 threads, 512 points, k = 20, median of 3 steps (see docs/performance.md
+# for how they were measured)
 RELEASE = {"per_part_8": 0.50, "per_part_32": 0.81, "forward_32": 12.2}
 
 

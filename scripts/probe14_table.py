@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The README's table of what fits 14 training objects (scripts/probe14.sh):
+"""The table of docs/research/mating.md of what fits 14 training objects (scripts/probe14.sh):
 each run's train-split evaluation (fresh points and rotations, 2 repeats) and its training
 minutes.
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The probe candidates of the README's learning table: each is configs/probe.py (8 two-part
+# The probe candidates of docs/research/probe.md: each is configs/probe.py (8 two-part
 # samples of Bracket + Mug, 256 resampled points, SO(3) inputs, pose losses only) with one
 # change, trained for the same 300 steps and evaluated on fresh samples and rotations of the
 # same objects (4 repeats) with the stability figure. Resumable: finished runs are skipped.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The translation candidates of the README's learning section. Each row is configs/probe.py
+# The translation candidates of docs/research/probe.md. Each row is configs/probe.py
 # (Bracket + Mug, 8 two-part samples, 512 resampled points, SO(3) inputs) with one change
 # from `n512_base` (the probe as it was before them: the paper's part correlation, the squared
 # translation loss only), trained for 300 steps and evaluated on fresh samples and rotations of

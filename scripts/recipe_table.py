@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The README's common-budget table from docs/results/recipe_table/*.test.json and
+"""The common-budget table of docs/research/ablations.md from docs/results/recipe_table/*.test.json and
 *.metrics.jsonl (made by scripts/recipe_table.sh).
 
     python scripts/recipe_table.py

@@ -38,7 +38,7 @@ for name in zrot_vnhead zrot_baseline; do
   [ -f "$OUT/$name.z.json" ] || $PY bin/eval --workdir "runs/$name" --rotation z --out "$OUT/$name.z.json" > "runs/$name.z.eval.log" 2>&1
 done
 
-# performance figures of the README (a quiet machine: nothing else running)
+# performance figures of docs/performance.md (a quiet machine: nothing else running)
 [ -f docs/results/bench/bench_paper.json ] || $PY bin/bench --out docs/results/bench/bench_paper.json > runs/bench.log 2>&1
 
 # ablations (mating; the "ours" row is the mating run above, same budget)

@@ -22,8 +22,8 @@ def main(name, workdir, results_json, command):
             picked.append(i)
     samples = ds.batch(np.array(picked), epoch=0)
     note = ("Trained with the CPU recipe (frame-averaged encoder, no part correlation, SVD rotation head, "
-            "equivariant translation, translation distance loss) at 512 points per part; see the README's "
-            "learning section. `samples.npz` holds 2 held-out test "
+            "equivariant translation, translation distance loss) at 512 points per part; see docs/model.md "
+            "and docs/research/. `samples.npz` holds 2 held-out test "
             "samples per category for the shipped-weights test.")
     print(export_checkpoint(workdir, name, command, results_json=results_json, note=note, samples=samples))
 
