@@ -125,3 +125,51 @@ def test_plot_and_ab(runs):
     assert r["code"] == 0, r["stdout"][-2000:]
     doc = json.loads(r["stdout"].strip().splitlines()[-1])
     assert doc["max_grad_diff"] < 1e-5 and doc["neighbor_max"]["grad"] > 0
+
+
+def _docs():
+    return [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")),
+            *sorted((ROOT / "jax_assembly" / "pretrained").glob("*/README.md"))]
+
+
+def test_docs_name_only_committed_files():
+    """Every relative link of the README and docs/, and every docs/results/... or scripts/...
+    path they quote, exists (a moved results file cannot leave a figure without its source)."""
+    import re
+    missing = []
+    for doc in _docs():
+        text = doc.read_text()
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if not target.startswith(("http", "#", "mailto:")):
+                if not (doc.parent / target.split("#")[0]).exists():
+                    missing.append(f"{doc.relative_to(ROOT)}: {target}")
+        for m in re.finditer(r"(docs/results/[\w./-]+|scripts/[\w.]+\.(?:py|sh))", text):
+            path = m.group(1).rstrip(".,")
+            if text[m.end():m.end() + 1] in ("{", "*"):  # a pattern such as reference_{mating,fracture}.json
+                continue
+            if not path.endswith("/") and "NAME" not in path and "MODE" not in path and not (ROOT / path).exists():
+                missing.append(f"{doc.relative_to(ROOT)}: {path}")
+    assert not missing, missing
+
+
+def test_results_folders_say_what_is_current():
+    results = ROOT / "docs" / "results"
+    folders = {p.parent for p in results.rglob("*") if p.is_file() and p.name != "README.md"} - {results}
+    for folder in folders:
+        if folder.parent.name == "probe":  # probe300/, translation/: described by probe/README.md
+            continue
+        readme = folder / "README.md"
+        assert readme.is_file(), f"{folder.relative_to(ROOT)} has no README"
+        text = readme.read_text()
+        assert "current" in text or "archived" in text, readme
+        for f in folder.iterdir():
+            if f.is_file() and f.name != "README.md":
+                assert f"`{f.name}`" in text, f"{readme.relative_to(ROOT)} does not list {f.name}"
+
+
+def test_no_absolute_paths_in_results_meta():
+    for path in (ROOT / "docs" / "results").rglob("*.json"):
+        doc = json.loads(path.read_text())
+        meta = doc.get("meta", {}) if isinstance(doc, dict) else {}
+        for key, value in meta.items():
+            assert not (isinstance(value, str) and value.startswith("/")), f"{path.relative_to(ROOT)}: meta.{key}"
