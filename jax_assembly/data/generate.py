@@ -52,10 +52,13 @@ __all__ = [
     "generate_benchmark",
 ]
 
-GENERATOR_VERSION = "1.2"
+GENERATOR_VERSION = "1.3"
 """1.1: pieces are judged as written to OBJ and read back (a retry replaces bad ones);
-1.2: fracture merging re-partitions by seed groups instead of uniting meshes."""
-TASK_VERSIONS = {"mating": "1.1", "fracture": "1.2"}
+1.2: fracture merging re-partitions by seed groups instead of uniting meshes;
+1.3: manifold3d 4 (its meshes differ from 3.x's in vertex order and count), and the canonical
+pose is a function of the shape (boxes' sides sorted, brackets upright with an L's longer arm
+along x, a stool's first leg on +x: ``shapes.CANONICAL_POSE_RULES``)."""
+TASK_VERSIONS = {"mating": "1.3", "fracture": "1.3"}
 """The generator version each task's samples were last changed in (recorded in manifests)."""
 TASKS = ("mating", "fracture")
 DEFAULTS = {
@@ -63,6 +66,15 @@ DEFAULTS = {
     "fracture": {"num_shapes": 280, "cuts_per_shape": 8},
 }
 """Default benchmark sizes per task (20 shapes per category x 14 categories)."""
+
+
+def _manifold3d_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("manifold3d")
+    except PackageNotFoundError:  # a source build without metadata
+        return "unknown"
 
 
 def _tag(text: str) -> int:
@@ -163,8 +175,9 @@ class GenerationReport:
 
 
 _SHAPE_CACHE: dict = {}
-_RECORDED_ONLY = ("num_shapes", "val_fraction", "test_fraction")
-"""Manifest entries that change no sample file (a rerun with other values only re-splits)."""
+_RECORDED_ONLY = ("num_shapes", "val_fraction", "test_fraction", "manifold3d")
+"""Manifest entries that change no sample file (a rerun with other values only re-splits), or
+that are recorded for the reader (the manifold3d version the meshes were made with)."""
 
 
 def _shape(category: str, index: int, seed: int):
@@ -346,7 +359,8 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
                 f"({', '.join(diff)}); use another --out folder or delete {manifest}"
             )
     atomic_write_text(manifest, json.dumps({**params, "num_shapes": num_shapes, "val_fraction": val_fraction,
-                                            "test_fraction": test_fraction}, indent=1, sort_keys=True) + "\n")
+                                            "test_fraction": test_fraction, "manifold3d": _manifold3d_version()},
+                                           indent=1, sort_keys=True) + "\n")
     _clean_stale(root / subset)
 
     opt_items = tuple(sorted(options.items()))

@@ -20,7 +20,15 @@ from scipy.interpolate import PchipInterpolator
 
 from .meshutil import normalize_solid
 
-__all__ = ["CATEGORIES", "REVOLUTION_CATEGORIES", "MIN_WALL", "make_shape", "category_builder"]
+__all__ = [
+    "CATEGORIES",
+    "REVOLUTION_CATEGORIES",
+    "MIN_WALL",
+    "CANONICAL_POSE_RULES",
+    "make_shape",
+    "category_builder",
+    "canonical_pose_problem",
+]
 
 MIN_WALL = 0.035
 """Minimum wall / strut thickness after normalisation (largest bounding-box side 1)."""
@@ -70,8 +78,19 @@ def _vessel_profile(z_K, r_K, wall) -> mf.CrossSection:
     return (outer - inner - opening).simplify(1e-5)
 
 
-def _revolve(section: mf.CrossSection) -> mf.Manifold:
-    return section.revolve(circular_segments=_SEG)
+# manifold3d renamed the segment-count keyword in 4.0 (``circular_segments`` -> ``quality``) but
+# kept its position, so the three helpers below pass it positionally: one spelling for 3.x and 4.x.
+def _revolve(section: mf.CrossSection, segments: int = _SEG) -> mf.Manifold:
+    """Revolve an (r, z) section about z with ``segments`` facets around the axis."""
+    return section.revolve(segments)
+
+
+def _cylinder(height: float, radius: float, segments: int, center: bool = False) -> mf.Manifold:
+    return mf.Manifold.cylinder(height, radius, -1.0, segments, center)
+
+
+def _round_offset(section: mf.CrossSection, delta: float, segments: int) -> mf.CrossSection:
+    return section.offset(delta, mf.JoinType.Round, 2.0, segments)
 
 
 def _curve(z_knots, r_knots, n=_PROFILE_PTS):
@@ -112,9 +131,7 @@ def _mug(rng):
     tube = _u(rng, 0.55, 0.8) * wall * 1.2 + 0.02  # handle tube radius
     z_c = _u(rng, 0.45, 0.55) * height
     handle = (
-        mf.CrossSection.circle(tube, 16)
-        .translate((ring, 0.0))
-        .revolve(circular_segments=24)  # torus about z, in the xy plane
+        _revolve(mf.CrossSection.circle(tube, 16).translate((ring, 0.0)), 24)  # torus in the xy plane
         .rotate((90.0, 0.0, 0.0))  # now in the xz plane, centred at the origin
         .translate((r, 0.0, z_c))
     )
@@ -179,7 +196,7 @@ def _ring(rng):
         section = mf.CrossSection.circle(half, 20)
     else:
         section = mf.CrossSection.square((2 * half, _u(rng, 1.0, 2.5) * half), center=True)
-    return section.translate((radius, 0.0)).revolve(circular_segments=48)
+    return _revolve(section.translate((radius, 0.0)), 48)
 
 
 # ----------------------------------------------------------------------------- non-rotational
@@ -198,15 +215,16 @@ def _chamfer_box(size_3, bevel):
 
 
 def _box(rng):
-    size = np.array([1.0, _u(rng, 0.4, 1.0), _u(rng, 0.3, 1.0)])
+    # Sides sorted longest to shortest along x, y, z: a box that could stand on any of its faces
+    # gets one canonical pose (longest side along x, shortest up), fixed by its shape alone.
+    size = np.array([1.0, *sorted((_u(rng, 0.4, 1.0), _u(rng, 0.3, 1.0)), reverse=True)])
     kind = rng.integers(3)
     if kind == 0:  # bevelled box
         return _chamfer_box(size, _u(rng, 0.05, 0.2) * size.min())
     if kind == 1:  # rounded box with through holes
         r = _u(rng, 0.05, 0.15) * size[:2].min()
         body = (
-            mf.CrossSection.square(tuple(size[:2] - 2 * r), center=True)
-            .offset(r, mf.JoinType.Round, circular_segments=24)
+            _round_offset(mf.CrossSection.square(tuple(size[:2] - 2 * r), center=True), r, 24)
             .extrude(size[2])
         )
         for _ in range(rng.integers(1, 4)):
@@ -217,7 +235,7 @@ def _box(rng):
             for a in others:
                 lim = size[a] / 2 - radius - 2 * MIN_WALL
                 centre[a] = _u(rng, -lim, lim) if lim > 0 else 0.0
-            hole = mf.Manifold.cylinder(3.0, radius, circular_segments=24, center=True)
+            hole = _cylinder(3.0, radius, 24, center=True)
             rot = {0: (0.0, 90.0, 0.0), 1: (90.0, 0.0, 0.0), 2: (0.0, 0.0, 0.0)}[axis]
             hole = hole.rotate(rot).translate(tuple(centre + np.array([0, 0, size[2] / 2])))
             body = body - hole
@@ -229,7 +247,7 @@ def _box(rng):
 
 
 def _leg(bottom_3, top_3, radius):
-    disc = mf.Manifold.cylinder(1e-3, radius, circular_segments=16)
+    disc = _cylinder(1e-3, radius, 16)
     return mf.Manifold.batch_hull([disc.translate(tuple(bottom_3)), disc.translate(tuple(top_3))])
 
 
@@ -238,9 +256,9 @@ def _table(rng):
     t_top = _u(rng, 0.04, 0.07)
     leg_r = _u(rng, 0.03, 0.05)
     if rng.random() < 0.3:  # round pedestal table
-        top = mf.Manifold.cylinder(t_top, 0.5, circular_segments=48).translate((0, 0, height - t_top))
-        column = mf.Manifold.cylinder(height, 1.5 * leg_r, circular_segments=24)
-        foot = mf.Manifold.cylinder(t_top, _u(rng, 0.2, 0.3), circular_segments=32)
+        top = _cylinder(t_top, 0.5, 48).translate((0, 0, height - t_top))
+        column = _cylinder(height, 1.5 * leg_r, 24)
+        foot = _cylinder(t_top, _u(rng, 0.2, 0.3), 32)
         return top + column + foot
     top = mf.Manifold.cube((width, depth, t_top), center=True).translate((0, 0, height - t_top / 2))
     inset = _u(rng, 0.05, 0.12)
@@ -256,9 +274,9 @@ def _table(rng):
 def _stool(rng):
     height, r_seat = 1.0, _u(rng, 0.25, 0.4)
     t_seat, leg_r = _u(rng, 0.06, 0.1), _u(rng, 0.035, 0.05)
-    seat = mf.Manifold.cylinder(t_seat, r_seat, circular_segments=40).translate((0, 0, height - t_seat))
+    seat = _cylinder(t_seat, r_seat, 40).translate((0, 0, height - t_seat))
     n_legs = int(rng.integers(3, 5))
-    phase = _u(rng, 0.0, 2 * np.pi)
+    phase = 0.0  # first leg along +x: the legs' azimuth is part of the canonical pose
     parts = [seat]
     r_top, r_bot = 0.7 * r_seat, _u(rng, 0.8, 1.1) * r_seat
     for k in range(n_legs):
@@ -269,12 +287,8 @@ def _stool(rng):
         z_ring = _u(rng, 0.3, 0.45) * height
         frac = z_ring / (height - t_seat / 2)
         r_ring = r_bot + (r_top - r_bot) * frac
-        parts.append(
-            mf.CrossSection.circle(0.7 * leg_r, 12)
-            .translate((r_ring, 0.0))
-            .revolve(circular_segments=40)
-            .translate((0, 0, z_ring))
-        )
+        rung = _revolve(mf.CrossSection.circle(0.7 * leg_r, 12).translate((r_ring, 0.0)), 40)
+        parts.append(rung.translate((0, 0, z_ring)))
     return mf.Manifold.batch_boolean(parts, mf.OpType.Add)
 
 
@@ -282,6 +296,10 @@ def _bracket(rng):
     t = _u(rng, 0.06, 0.12)
     a, b = _u(rng, 0.4, 1.0), _u(rng, 0.4, 1.0)
     kind = int(rng.integers(4))
+    if kind == 0:
+        # An L with arms (a, b) is an L with arms (b, a) turned half a turn about its diagonal:
+        # the longer arm always lies along x.
+        a, b = max(a, b), min(a, b)
     rects = {
         0: [(0, 0, a, t), (0, 0, t, b)],  # L
         1: [(0, b - t, a, b), (a / 2 - t / 2, 0, a / 2 + t / 2, b)],  # T
@@ -290,10 +308,9 @@ def _bracket(rng):
     }[kind]
     section = mf.CrossSection.batch_boolean([_rect(*r) for r in rects], mf.OpType.Add)
     length = _u(rng, 0.6, 1.0)
-    solid = section.extrude(length)
-    if rng.random() < 0.5:  # lying on its side: extrusion axis horizontal
-        solid = solid.rotate((90.0, 0.0, 0.0))
-    return solid
+    # One rule for every bracket: the extrusion axis is z (it used to lie on its side in half the
+    # draws, two canonical poses a quarter turn apart for one shape).
+    return section.extrude(length)
 
 
 def _column(rng):
@@ -358,3 +375,95 @@ def make_shape(category: str, rng: np.random.Generator) -> mf.Manifold:
     if len(parts) != 1:
         raise RuntimeError(f"{category} builder produced {len(parts)} components")
     return normalize_solid(solid)
+
+
+CANONICAL_POSE_RULES: dict[str, str] = {
+    **{c: "surface of revolution about z, opening (or foot) fixing up" for c in
+       ("Bowl", "Cup", "Vase", "Bottle", "WineGlass", "Plate", "Jar")},
+    "Ring": "surface of revolution about z",
+    "Mug": "body revolved about z, the handle on +x",
+    "Box": "sides sorted: longest along x, shortest along z",
+    "Table": "top at the top, its longer side along x",
+    "Stool": "seat at the top, a leg's foot on +x",
+    "Bracket": "a prism along z; an L's longer arm along x",
+    "Column": "a star prism along z, a point of its base on +x",
+}
+"""How each category's canonical pose follows from the object's shape alone.
+
+Each rule leaves only the shape's own symmetries free (a box's half turns, a stool's turns by
+one leg, any azimuth of a body of revolution), so two draws of one shape share one canonical
+pose up to those symmetries. :func:`canonical_pose_problem` checks a mesh against its rule."""
+
+
+def canonical_pose_problem(category: str, verts_Vx3, tol: float = 1e-6) -> str | None:
+    """Why the vertices of a normalised object break its :data:`CANONICAL_POSE_RULES` entry.
+
+    ``None`` when the object is in its canonical pose. The checks read the geometry only
+    (bounding box, vertex rings, the feet), never the generator's parameters, so they hold
+    for any object whose pose is a function of its shape and fail for one drawn in another
+    pose: a box on its long side, a bracket on its side, a stool turned about z.
+    """
+    v = np.asarray(verts_Vx3, dtype=np.float64)
+    category_builder(category)  # validates the name
+    lo, hi = v.min(0), v.max(0)
+    ext = hi - lo
+    if category in REVOLUTION_CATEGORIES or category == "Mug":
+        # The axis: the centroid for a body of revolution; for a mug (whose handle, in the x-z
+        # plane on +x, shifts the centroid) the centre of the body's y-extent, one radius in
+        # from its -x side. Every vertex ring is centred there.
+        y_c, r_body = 0.5 * (hi[1] + lo[1]), 0.5 * ext[1]
+        axis = np.array([lo[0] + r_body, y_c]) if category == "Mug" else np.zeros(2)
+        rel = v[:, :2] - axis
+        body = rel[rel[:, 0] <= 0]
+        rad = np.hypot(body[:, 0], body[:, 1])
+        if abs(body[:, 1].max() + body[:, 1].min()) > 1e-3 or abs(rad.max() - np.abs(body[:, 1]).max()) > 0.02:
+            return f"{category}: not a body of revolution about z"
+        if category == "Mug":
+            far = rel[np.argmax(np.hypot(rel[:, 0], rel[:, 1]))]
+            if far[0] <= 0 or abs(far[1]) > 0.25 * r_body:
+                return f"Mug: the handle is not on +x (farthest vertex at {far.round(3)})"
+        return None
+    if category == "Box":
+        if not (ext[0] >= ext[1] - tol and ext[1] >= ext[2] - tol):
+            return f"Box: sides {ext.round(3)} not sorted longest x to shortest z"
+        return None
+    if category == "Table":
+        if ext[0] < ext[1] - tol:
+            return f"Table: top {ext[:2].round(3)} has its longer side along y"
+        if _mass_low(lo, hi):
+            return "Table: the top is not at the top"
+        return None
+    if category in ("Bracket", "Column"):
+        levels = np.minimum(np.abs(v[:, 2] - lo[2]), np.abs(v[:, 2] - hi[2]))
+        if category == "Bracket" and levels.max() > tol:
+            return "Bracket: not a prism along z (it lies on its side)"
+        if category == "Column":
+            base = v[np.abs(v[:, 2] - lo[2]) < tol]
+            rad = np.hypot(base[:, 0], base[:, 1])
+            tips = base[rad > rad.max() - tol]
+            if len(base) < 6 or not (np.abs(np.arctan2(tips[:, 1], tips[:, 0])) < 1e-3).any():
+                return "Column: no point of its flat base star on +x"
+        elif _is_l_bracket(v) and ext[0] < ext[1] - tol:
+            return f"Bracket: the L's longer arm lies along y ({ext[:2].round(3)})"
+        return None
+    # Stool: the feet are the lowest vertices; one foot's centre lies on +x.
+    feet = v[v[:, 2] < lo[2] + 1e-3]
+    ang = np.arctan2(feet[:, 1], feet[:, 0])
+    if not (np.abs(ang) < 0.2).any():
+        return f"Stool: no foot on +x (feet at {np.degrees(np.unique(ang.round(1))).round(0)} deg)"
+    if _mass_low(lo, hi):
+        return "Stool: the seat is not at the top"
+    return None
+
+
+def _mass_low(lo, hi) -> bool:
+    """A top-heavy object (a table's top, a stool's seat) has its volume centroid, the origin,
+    well above the middle of its height (0.3 to 0.8 of the half-height in 60 draws each)."""
+    return 0.5 * (hi[2] + lo[2]) > -0.1 * (hi[2] - lo[2])
+
+
+def _is_l_bracket(v) -> bool:
+    """An L profile: the base (z = min) section has six corners, one of them re-entrant."""
+    base = v[np.abs(v[:, 2] - v[:, 2].min()) < 1e-9][:, :2]
+    corners = np.unique(base.round(9), axis=0)
+    return len(corners) == 6
