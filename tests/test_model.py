@@ -2,10 +2,12 @@
 import dataclasses
 import functools
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import reorder_atol, scale_of
 
 import jax_assembly as ja
 from jax_assembly import geometry as g
@@ -16,6 +18,22 @@ from jax_assembly.model import correlate, dense_G, encoder as E, forward
 TINY = ModelConfig(k=6, edge_channels=4, feat_dim=8, regressor_widths=(32, 16), head_hidden=16,
                    vn_head_channels=(8, 4), recon_points=16, recon_widths=(16,), disc_widths=(8, 16), disc_points=32)
 N = 48
+DEPTH = 10  # layers of the tiny network, encoder and head, that a reordered sum passes through
+
+
+def _close(got, want, width=N, what=""):
+    """``got == want`` up to the rounding of a reordered float32 computation of their size."""
+    atol = reorder_atol(scale_of(want), depth=DEPTH, width=width)
+    chex.assert_trees_all_close(jnp.asarray(got), jnp.asarray(want), rtol=0.0, atol=atol, custom_message=what)
+
+
+def _assert_same_poses(got, want, what):
+    """Two float32 evaluations of the same poses (rot, trans) in another summation order: equal to
+    the worst-case accumulated rounding of their size (tests/tolerances.py): the widest sum is the
+    mean over the N points of a part."""
+    for key in ("rot", "trans"):
+        atol = reorder_atol(scale_of(want[key]), depth=DEPTH, width=N)
+        chex.assert_trees_all_close(got[key], want[key], rtol=0.0, atol=atol, custom_message=f"{what}: {key}")
 
 
 def _parts(seed, B=2, P=3):
@@ -63,9 +81,10 @@ def test_H_equivariant_to_own_rotation_invariant_to_others(h_setup, seed):
     Q = _rot(seed)
     H_i = fwd(_rotate_part(pts, 0, 1, Q), mask)["H"]
     # part 1 rotated: its H rotates (H @ Q.T), the others' H are unchanged
-    assert _rel(H_i[0, 1], H[0, 1] @ Q.T) <= 1e-5
-    assert _rel(H_i[0, 0], H[0, 0]) <= 1e-5 and _rel(H_i[0, 2], H[0, 2]) <= 1e-5
-    assert _rel(H_i[1], H[1]) <= 1e-6  # other objects untouched
+    assert _rel(H_i[0, 1], H[0, 1] @ Q.T) <= reorder_atol(depth=DEPTH, width=N)
+    tol = reorder_atol(depth=DEPTH, width=N)  # relative: _rel divides by the size
+    assert _rel(H_i[0, 0], H[0, 0]) <= tol and _rel(H_i[0, 2], H[0, 2]) <= tol
+    assert _rel(H_i[1], H[1]) <= tol  # other objects untouched
 
 
 def test_residual_correlation_keeps_the_part_and_its_symmetries():
@@ -79,12 +98,13 @@ def test_residual_correlation_keeps_the_part_and_its_symmetries():
     mask = jnp.ones(pts.shape[:2], bool)
     out = fwd(pts, mask)
     want = out["F"] + correlate(params["gen"]["g_proj"], out["F"], out["inv"], mask)
-    np.testing.assert_allclose(np.asarray(out["H"]), np.asarray(want), rtol=1e-5, atol=1e-6)
+    _close(out["H"], want, what="H = F + correlation")
     assert _rel(out["H"], out["F"]) > 1e-2  # the correlation term is there
     Q = _rot(7)
     H_i = fwd(_rotate_part(pts, 0, 2, Q), mask)["H"]
-    assert _rel(H_i[0, 2], out["H"][0, 2] @ Q.T) <= 1e-5
-    assert _rel(H_i[0, 0], out["H"][0, 0]) <= 1e-5 and _rel(H_i[0, 1], out["H"][0, 1]) <= 1e-5
+    assert _rel(H_i[0, 2], out["H"][0, 2] @ Q.T) <= reorder_atol(depth=DEPTH, width=N)
+    tol = reorder_atol(depth=DEPTH, width=N)
+    assert _rel(H_i[0, 0], out["H"][0, 0]) <= tol and _rel(H_i[0, 1], out["H"][0, 1]) <= tol
     # without the correlation there is nothing to add: an error, not a silent no-op
     with pytest.raises(ValueError, match="corr_residual"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(cfg, corr=False))
@@ -132,8 +152,8 @@ def test_permuting_parts_permutes_outputs(setup):
     out = fwd(pts, mask)
     perm = jnp.array([2, 0, 3, 1])
     outp = fwd(pts[:, perm], mask)
-    np.testing.assert_allclose(np.asarray(outp["rot"]), np.asarray(out["rot"][:, perm]), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(outp["trans"]), np.asarray(out["trans"][:, perm]), atol=1e-5)
+    chex.assert_shape([outp["rot"], outp["trans"]], [(1, 4, 3, 3), (1, 4, 3)])
+    _assert_same_poses(outp, {k: out[k][:, perm] for k in ("rot", "trans")}, "permuted parts")
 
 
 def test_padded_parts_change_nothing(setup):
@@ -146,10 +166,10 @@ def test_padded_parts_change_nothing(setup):
     mask = jnp.array([[True, True, True, False, False]])
     for pp in (padded, padded2):
         outp = fwd(pp, mask)
-        np.testing.assert_allclose(np.asarray(outp["rot"][:, :3]), np.asarray(out["rot"]), atol=1e-5)
-        np.testing.assert_allclose(np.asarray(outp["trans"][:, :3]), np.asarray(out["trans"]), atol=1e-5)
-        np.testing.assert_allclose(np.asarray(outp["rot"][:, 3:]), np.broadcast_to(np.eye(3), (1, 2, 3, 3)))
-        np.testing.assert_allclose(np.asarray(outp["trans"][:, 3:]), 0.0)
+        _assert_same_poses({k: outp[k][:, :3] for k in ("rot", "trans")}, out, "padded object")
+        # padded slots get exactly the identity pose (a select, no arithmetic)
+        chex.assert_trees_all_equal(outp["rot"][:, 3:], jnp.broadcast_to(jnp.eye(3), (1, 2, 3, 3)))
+        chex.assert_trees_all_equal(outp["trans"][:, 3:], jnp.zeros((1, 2, 3)))
 
 
 def test_one_part_object_falls_back_to_its_own_correlation(setup):
@@ -161,7 +181,7 @@ def test_one_part_object_falls_back_to_its_own_correlation(setup):
     for key in ("rot", "trans", "H"):
         assert np.all(np.isfinite(np.asarray(out[key])))
     G = dense_G(params["gen"]["g_proj"], out["inv"])[0, 0]               # f x f
-    np.testing.assert_allclose(np.asarray(out["H"][0, 0]), np.asarray(G @ out["F"][0, 0]), rtol=1e-4, atol=1e-5)
+    _close(out["H"][0, 0], G @ out["F"][0, 0], width=cfg.f, what="H_0 = G_0 F_0")
     R = np.asarray(out["rot"][0, 0])
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
     assert abs(np.linalg.det(R) - 1.0) < 1e-5
@@ -183,9 +203,9 @@ def test_correlation_factored_equals_dense():
         valid = [p for p in range(P) if mask[b, p]]
         for i in valid:
             ref = sum(G[b, j] @ F[b, i] for j in valid if j != i) / (len(valid) - 1)
-            np.testing.assert_allclose(np.asarray(H[b, i]), np.asarray(ref), rtol=1e-5, atol=1e-5)
+            _close(H[b, i], ref, width=f * P, what="factored vs dense")
     # G really is Linear(3 -> f) applied to the invariant rows
-    np.testing.assert_allclose(np.asarray(G[0, 0]), np.asarray(inv[0, 0] @ gp["w"].T + gp["b"]), atol=1e-5)
+    _close(G[0, 0], inv[0, 0] @ gp["w"].T + gp["b"], width=3, what="G = Linear(3 -> f)")
 
 
 def _reference_vn_encoder(params, pts, cfg):
@@ -213,8 +233,9 @@ def test_fast_encoder_equals_reference(cfg):
     F, inv = jax.jit(lambda p: E.vn_encoder_apply(params, p, cfg))(pts)
     Fr, invr = jax.jit(lambda p: _reference_vn_encoder(params, p, cfg))(pts)
     assert F.shape == (cfg.f, 3) and inv.shape == (cfg.f, 3)
-    np.testing.assert_allclose(np.asarray(F), np.asarray(Fr), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(inv), np.asarray(invr), atol=1e-5)
+    width = max(n, cfg.feat_dim)  # the widest sum: over the points, or over the channels
+    _close(F, Fr, width, "F")
+    _close(inv, invr, width, "inv")
 
 
 def test_encoder_equivariance_and_invariance():
@@ -226,8 +247,8 @@ def test_encoder_equivariance_and_invariance():
     for s in range(3):
         Q = _rot(10 + s)
         Fq, invq = enc(pts @ Q.T)
-        assert _rel(Fq, F @ Q.T) <= 1e-5
-        assert _rel(invq, inv) <= 1e-5
+        assert _rel(Fq, F @ Q.T) <= reorder_atol(depth=DEPTH, width=N)
+        assert _rel(invq, inv) <= reorder_atol(depth=DEPTH, width=N)
 
 
 def test_assemble_api_shapes_jit_vmap():
@@ -240,18 +261,18 @@ def test_assemble_api_shapes_jit_vmap():
     assert R.dtype == jnp.float32 and t.dtype == jnp.float32
     # also accepts the full Config, and numpy inputs
     R2, _ = ja.assemble(params, np.asarray(pts), np.asarray(mask), ja.Config(model=cfg))
-    np.testing.assert_allclose(np.asarray(R2), np.asarray(R), atol=1e-6)
+    _close(R2, R, what="Config and numpy inputs")
     # inside the caller's jit with a static config
     Rj, tj = jax.jit(ja.assemble, static_argnames="config")(params, pts, mask, config=cfg)
-    np.testing.assert_allclose(np.asarray(Rj), np.asarray(R), atol=1e-5)
+    _close(Rj, R, what="inside jit")
     # vmapped over a batch of unbatched objects
     Rv, tv = jax.vmap(lambda p, m: ja.assemble(params, p, m, cfg))(pts, mask)
-    np.testing.assert_allclose(np.asarray(Rv), np.asarray(R), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(tv), np.asarray(t), atol=1e-5)
+    _close(Rv, R, what="vmapped rot")
+    _close(tv, t, what="vmapped trans")
     # the contract: rot @ x + trans
     ref = jnp.einsum("bpij,bpnj->bpni", R, pts) + t[:, :, None]
     out = forward(params, pts, mask, cfg)
-    np.testing.assert_allclose(np.asarray(_assembled_pts(out, pts)), np.asarray(ref), atol=1e-5)
+    _close(_assembled_pts(out, pts), ref, what="rot @ x + trans")
 
 
 def test_assemble_rejects_bad_shapes():
@@ -368,7 +389,7 @@ def test_whole_shape_feature_is_equivariant_and_matches_encode_whole(encoder):
     whole = pts.reshape(pts.shape[0], -1, 3)[:, ::3]  # N points of the whole
     fwd = jax.jit(lambda p, w: forward(params, p, mask, cfg, whole_BxNx3=w)["F_whole"])
     Fw = fwd(pts, whole)
-    assert _rel(Fw, encode_whole(params, whole, cfg)) <= 1e-5
+    assert _rel(Fw, encode_whole(params, whole, cfg)) <= reorder_atol(depth=DEPTH, width=N)
     Q = _rot(30)
     assert _rel(fwd(pts, whole @ Q.T + 0.3), Fw @ Q.T) <= 1e-4  # rotated and moved whole
 
@@ -429,7 +450,7 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     fwd = jax.jit(lambda x: forward(params, x, mask, cfg))
     out = fwd(pts)
     out2 = fwd(jnp.where(mask[..., None, None], pts, 7.0))
-    np.testing.assert_allclose(np.asarray(out["rot"]), np.asarray(out2["rot"]), atol=1e-6)
+    _close(out2["rot"], out["rot"], what="padded slots filled with 7")
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -509,14 +530,14 @@ def test_translation_context_reads_the_other_parts():
     out_b = fwd(bigger, mask)
     assert _rel(out_b["trans"][0, 0], out["trans"][0, 0]) > 1e-2          # part 2 of object 0 is real
     assert _rel(out_b["rot"][0, 0], out["rot"][0, 0]) <= 1e-5              # rotations do not read the context
-    np.testing.assert_allclose(np.asarray(out_b["trans"][1, :2]), np.asarray(out["trans"][1, :2]), atol=1e-6)
+    _close(out_b["trans"][1, :2], out["trans"][1, :2], what="a padded slot's content")
     swapped = fwd(pts[:, jnp.array([0, 2, 1])], jnp.ones((2, 3), bool))
     full = fwd(pts, jnp.ones((2, 3), bool))
-    np.testing.assert_allclose(np.asarray(swapped["trans"][:, 0]), np.asarray(full["trans"][:, 0]), atol=1e-5)
+    _close(swapped["trans"][:, 0], full["trans"][:, 0], what="order of the other parts")
     plain = dataclasses.replace(cfg, trans_context=0)
     pp = ja.init_params(jax.random.PRNGKey(0), plain)
     f0 = jax.jit(lambda x: forward(pp, x, mask, plain))
-    np.testing.assert_allclose(np.asarray(f0(bigger)["trans"][0, 0]), np.asarray(f0(pts)["trans"][0, 0]), atol=1e-6)
+    _close(f0(bigger)["trans"][0, 0], f0(pts)["trans"][0, 0], what="no context")
 
 
 @pytest.mark.parametrize("change", [dict(head_trans="invariant"), dict(rot_head="mlp"), dict(trans_context=-1)])
@@ -630,4 +651,4 @@ def test_chunked_encoding_gives_the_same_poses(cfg):
     out = forward(params, pts, mask, cfg)
     out_c = forward(params, pts, mask, dataclasses.replace(cfg, encoder_chunk=4))
     for k in ("rot", "trans") + (("rot_hyp", "branch_logits") if cfg.fa_branches == "hypotheses" else ()):
-        np.testing.assert_allclose(np.asarray(out_c[k]), np.asarray(out[k]), atol=1e-5, err_msg=k)
+        _close(out_c[k], out[k], what=k)
