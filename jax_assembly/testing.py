@@ -9,7 +9,10 @@ from ._jit import jit
 from .geometry import random_rotation
 
 __all__ = ["rotate_vectors", "equivariance_error", "invariance_error", "assert_equivariant", "assert_invariant",
-           "rigid_fit"]
+           "rigid_fit", "FLOAT32_EPS", "float32_atol"]
+
+FLOAT32_EPS = float(np.finfo(np.float32).eps)
+"""The float32 machine epsilon, ``2**-23``: one rounding moves a value by at most half of it, relative."""
 
 
 def rotate_vectors(x_xCx3, Q_3x3):
@@ -87,3 +90,16 @@ def rigid_fit(a_Nx3, b_Nx3):
     g = cb - G @ ca
     rms = float(np.sqrt(np.mean(np.sum((a @ G.T + g - b) ** 2, axis=1))))
     return G, g, rms
+
+
+def float32_atol(scale=1.0, depth=1, width=1, conditioning=1.0):
+    """A worst-case absolute tolerance for a float32 computation evaluated twice with different
+    roundings (another order of sums, a rotated input): ``depth`` layers of sums of ``width``
+    terms, each rounding relative to the quantity's ``scale``, amplified by ``conditioning``
+    (an eigen-decomposition or SVD: about the inverse relative gap of the values it separates).
+
+    Examples:
+        >>> f"{float32_atol(1.0, depth=2, width=10):.2e}"
+        '2.38e-06'
+    """
+    return FLOAT32_EPS * float(scale) * max(depth, 1) * max(width, 1) * max(conditioning, 1.0)
