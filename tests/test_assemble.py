@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 import jax_assembly as ja
 from jax_assembly.cli import assemble_main
+from jax_assembly.testing import float32_atol
 from jax_assembly.train import save_params
 from conftest import TINY_MODEL
 
@@ -245,3 +246,21 @@ def test_error_cases(tmp_path, ckpt, capsys):
     _write_fragments(str(point))
     np.save(point / "c_points.npy", np.ones((20, 3)))
     _expect_error([str(point), "--checkpoint", ckpt], capsys, "c_points.npy", "single point")
+
+
+def test_unbatched_assemble_validates_its_inputs_and_equals_the_batched_call(ckpt):
+    params, config = ja.load_checkpoint(ckpt)
+    pts = np.random.default_rng(0).normal(size=(3, 32, 3)).astype(np.float32) * [0.3, 0.2, 0.1]
+    mask = np.array([True, True, False])
+    R, t = ja.assemble(params, pts, mask, config)
+    chex.assert_shape([R, t], [(3, 3, 3), (3, 3)])
+    Rb, tb = ja.assemble(params, pts[None], mask[None], config)
+    # the same computation with a batch axis in front: the same value to float32 roundings
+    chex.assert_trees_all_close((R, t), (Rb[0], tb[0]), rtol=0, atol=float32_atol(1.0, depth=8, width=32))
+    for bad_mask in (np.ones(4, bool), np.ones((1, 3), bool), np.ones((), bool)):
+        with pytest.raises(ValueError, match=r"mask must be \[P\] = \[3\] for unbatched parts"):
+            ja.assemble(params, pts, bad_mask, config)
+    with pytest.raises(ValueError, match=r"parts must be \[P, N, 3\]"):
+        ja.assemble(params, pts[..., :2], mask, config)
+    with pytest.raises(ValueError, match=r"parts must be \[B, P, N, 3\]"):
+        ja.assemble(params, pts[0], mask, config)

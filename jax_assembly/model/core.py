@@ -231,6 +231,11 @@ def assemble(params, parts, mask, config):
     mask = jnp.asarray(mask, bool)
     cfg = model_config(config)
     if parts.ndim == 3:
+        if parts.shape[-1] != 3:
+            raise ValueError(f"parts must be [P, N, 3] (or [B, P, N, 3]), got {list(parts.shape)}")
+        if mask.shape != parts.shape[:1]:
+            raise ValueError(f"mask must be [P] = {list(parts.shape[:1])} for unbatched parts "
+                             f"{list(parts.shape)}, got {list(mask.shape)}")
         R, t = _assemble_batched(params, parts[None], mask[None], cfg)
         return R[0], t[0]
     validate_inputs(parts, mask)
