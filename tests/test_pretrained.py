@@ -3,11 +3,13 @@ import os
 import subprocess
 import sys
 
+import chex
 import numpy as np
 import pytest
 
 import jax_assembly as ja
 from jax_assembly.pretrained import available, pretrained_path, reference_input
+from jax_assembly.testing import float32_atol
 
 NAMES = available()
 
@@ -23,8 +25,7 @@ def test_checkpoint_loads_and_matches_reference(name):
     pts, mask = reference_input(config)
     np.testing.assert_array_equal(pts, ref["points"])
     R, t = ja.assemble(params, pts, mask, config)
-    np.testing.assert_allclose(np.asarray(R), ref["rot"], atol=1e-4)
-    np.testing.assert_allclose(np.asarray(t), ref["trans"], atol=1e-4)
+    _assert_same_outputs((R, t), (ref["rot"], ref["trans"]), pts, mask)
     size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(os.path.dirname(pretrained_path(name))) for f in fs)
     assert size <= 20 * 2**20, f"{name}: {size / 2**20:.1f} MB"
 
@@ -61,6 +62,22 @@ def test_checkpoint_dirs_resolve_from_shipped_names():
         resolve_checkpoint_dir("no-such-checkpoint")
 
 
+def _assert_same_outputs(got, want, pts, mask):
+    """Poses of one checkpoint on one input computed twice (another machine, another batch
+    shape): equal up to float32 roundings relative to the outputs' size, over the network's
+    depth and its sums of ``N`` points (independent roundings: ``sqrt(N)``), times the
+    conditioning of the parts' PCA frames (``1 / gap``): 1.2e-4 for the mating reference's
+    translations (a slower machine differed by 1.5e-5), 1e-3 changes nothing a test should
+    let through."""
+    c = pts[mask] - pts[mask].mean(-2, keepdims=True)
+    w = np.linalg.eigvalsh(np.einsum("pni,pnj->pij", c, c).astype(np.float64))
+    gap = float(np.min(np.diff(w, axis=-1) / w[:, -1:]))
+    for g, w_, what in zip(got, want, ("rotations", "translations")):
+        atol = float32_atol(max(1e-3, float(np.max(np.abs(w_)))), depth=8, width=int(np.sqrt(pts.shape[-2])),
+                            conditioning=1 / gap)
+        chex.assert_trees_all_close(np.asarray(g), w_, rtol=0.0, atol=atol, custom_message=what)
+
+
 def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
     from jax_assembly.train.export import export_checkpoint
     dest = export_checkpoint("mating", "copy", "bin/train --config configs/mating.py", root=str(tmp_path),
@@ -68,11 +85,63 @@ def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
     assert dest == os.path.join(str(tmp_path), "copy")
     assert "bin/train --config configs/mating.py" in open(os.path.join(dest, "README.md")).read()
     params, config = ja.load_checkpoint(os.path.join(dest, "checkpoint"))
+    shipped, shipped_config = ja.load_checkpoint("mating")
     assert set(params["gen"]) == {"encoder", "head"}  # the recipe has no part correlation
+    assert config == shipped_config
+    chex.assert_trees_all_equal(params, shipped)      # every leaf, bit for bit: a copy
     new, old = (np.load(os.path.join(d, "reference.npz")) for d in (dest, os.path.dirname(pretrained_path("mating"))))
     np.testing.assert_array_equal(new["points"], old["points"])
-    np.testing.assert_allclose(new["rot"], old["rot"], atol=1e-5)
-    np.testing.assert_allclose(new["trans"], old["trans"], atol=1e-5)
+    # the written reference is what the parameters read back give, and what the shipped ones gave
+    R, t = ja.assemble(params, new["points"], new["mask"], config)
+    _assert_same_outputs((R, t), (new["rot"], new["trans"]), new["points"], new["mask"])
+    _assert_same_outputs((new["rot"], new["trans"]), (old["rot"], old["trans"]), new["points"], new["mask"])
+
+
+def test_export_samples_redraws_the_stored_samples_and_keeps_the_checkpoint(tmp_path):
+    """``python -m jax_assembly.train.export NAME`` on a copy of a shipped checkpoint and a
+    tiny benchmark: samples.npz is drawn from the test split, with ids; the checkpoint's
+    files are left byte for byte."""
+    import dataclasses
+    import shutil
+
+    from jax_assembly.train.data import ensure_benchmark
+    from jax_assembly.train.export import SAMPLE_KEYS, main
+    _, config = ja.load_checkpoint("mating")
+    data = dataclasses.replace(config.data, root=str(tmp_path / "data"), categories=("Box", "Cup"), num_shapes=10,
+                               cuts_per_shape=1)
+    ensure_benchmark(data, log=lambda *_: None, progress=False)
+    root = tmp_path / "pretrained"
+    shutil.copytree(os.path.dirname(pretrained_path("mating")), root / "mating")
+    main(["mating", "--per-category", "1", "--data-root", data.root, "--root", str(root)])
+    s = np.load(root / "mating" / "samples.npz")
+    assert set(s.files) == set(SAMPLE_KEYS)
+    chex.assert_shape(s["points"], (2, 2, config.data.num_points, 3))
+    assert sorted(s["category"].tolist()) == ["Box", "Cup"]
+    test_shapes, other_shapes = _split_shapes(data)
+    assert {i.rsplit("/", 1)[0] for i in s["sample_id"]} <= test_shapes
+    assert not {i.rsplit("/", 1)[0] for i in s["sample_id"]} & other_shapes
+    assert _tree_bytes(root / "mating" / "checkpoint") == _tree_bytes(pretrained_path("mating"))
+    new, old = (np.load(os.path.join(d, "reference.npz")) for d in (root / "mating", os.path.dirname(pretrained_path("mating"))))
+    _assert_same_outputs((new["rot"], new["trans"]), (old["rot"], old["trans"]), old["points"], old["mask"])
+
+
+def _tree_bytes(folder):
+    out = {}
+    for d, _, files in os.walk(folder):
+        for f in files:
+            with open(os.path.join(d, f), "rb") as fh:
+                out[os.path.relpath(os.path.join(d, f), folder)] = fh.read()
+    return out
+
+
+def _split_shapes(dcfg):
+    """``(test, train or val)`` shape ids (``<subset>/<Category>/<shape_id>``) of a benchmark,
+    from the split function alone (no data needed)."""
+    from jax_assembly.data.generate import plan_shapes, split_shapes
+    planned = plan_shapes(dcfg.num_shapes, list(dcfg.categories) or None)
+    train, val, test = split_shapes(planned, dcfg.val_fraction, dcfg.gen_seed, dcfg.test_fraction)
+    ids = lambda items: {f"{dcfg.subset_name}/{c}/{sid}" for c, _, sid in items}
+    return ids(test), ids(train) | ids(val)
 
 
 CHANCE_GD = np.pi / 2 + 2 / np.pi   # mean geodesic distance between two Haar-random rotations (2.207 rad)

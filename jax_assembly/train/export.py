@@ -13,7 +13,11 @@ from ..model import assemble
 from .checkpoint import load_checkpoint, resolve_checkpoint_dir, save_params
 from .evaluate import TABLE_COLUMNS
 
-__all__ = ["export_checkpoint"]
+__all__ = ["export_checkpoint", "export_samples", "pick_samples", "SAMPLE_KEYS"]
+
+SAMPLE_KEYS = BATCH_KEYS + ("category", "sample_id")
+"""What ``samples.npz`` holds: the batch arrays, each object's category and its sample id
+(``<subset>/<Category>/<shape_id>/fractured_<k>``, so a test can check it is held out)."""
 
 
 def export_checkpoint(workdir: str, name: str, command: str, results_json: str | None = None,
@@ -23,8 +27,10 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     with the command and the evaluation table, and ``reference.npz`` (a fixed input and
     the outputs the checkpoint must reproduce). ``root``: write under this folder instead of
     the package's ``pretrained/`` (returns the written ``<root>/<name>``). ``samples``: a batch
-    of held-out objects (:data:`jax_assembly.batch.BATCH_KEYS` and ``category``) stored as
-    ``samples.npz``, on which the shipped-weights test checks the model against chance."""
+    of held-out objects (:data:`SAMPLE_KEYS`, e.g. from :func:`pick_samples`) stored as
+    ``samples.npz``, on which the shipped-weights tests check the model against chance and
+    its equivariance. ``reference.npz`` holds the outputs of the parameters as written and
+    read back, not of those in memory."""
     params, config = load_checkpoint(workdir)
     step = os.path.basename(resolve_checkpoint_dir(workdir))
     keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
@@ -32,12 +38,9 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     if os.path.exists(dest):
         shutil.rmtree(dest)
     save_params(os.path.join(dest, "checkpoint"), {"gen": keep}, config)
-    pts, mask = pretrained.reference_input(config)
-    R, t = assemble({"gen": keep}, pts, mask, config)
-    np.savez(os.path.join(dest, "reference.npz"), points=pts, mask=mask, rot=np.asarray(R), trans=np.asarray(t))
+    _write_reference(dest)
     if samples is not None:
-        np.savez_compressed(os.path.join(dest, "samples.npz"),
-                            **{k: np.asarray(samples[k]) for k in BATCH_KEYS + ("category",)})
+        _write_samples(dest, samples)
     lines = [f"# Shipped checkpoint `{name}`", "",
              f"Config `{config.name}` (rot_head={config.model.rot_head}, encoder={config.model.encoder}); "
              f"the checkpoint of step {step} of a {config.train.steps}-step run on the synthetic "
@@ -58,3 +61,75 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     with open(os.path.join(dest, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     return dest
+
+
+def _write_reference(dest: str) -> None:
+    """``reference.npz``: the fixed input and the outputs of the checkpoint read back from ``dest``."""
+    params, config = load_checkpoint(os.path.join(dest, "checkpoint"))
+    pts, mask = pretrained.reference_input(config)
+    R, t = assemble(params, pts, mask, config)
+    np.savez(os.path.join(dest, "reference.npz"), points=pts, mask=mask, rot=np.asarray(R), trans=np.asarray(t))
+
+
+def _write_samples(dest: str, samples: dict) -> None:
+    missing = [k for k in SAMPLE_KEYS if k not in samples]
+    if missing:
+        raise KeyError(f"samples lack {', '.join(missing)} (need {', '.join(SAMPLE_KEYS)})")
+    np.savez_compressed(os.path.join(dest, "samples.npz"), **{k: np.asarray(samples[k]) for k in SAMPLE_KEYS})
+
+
+def pick_samples(config, split: str = "test", per_category: int = 2, seed: int = 2024, root: str | None = None):
+    """The first ``per_category`` samples of every category of ``split`` of the configured
+    benchmark (in the split's order), drawn as the loader draws them (epoch 0, full SO(3)
+    input rotations, ``seed``): a batch with :data:`SAMPLE_KEYS`. ``root``: the benchmark's
+    folder instead of ``config.data.root``."""
+    import dataclasses
+
+    from .data import open_split
+
+    dcfg = config.data if root is None else dataclasses.replace(config.data, root=root)
+    ds = open_split(dcfg, split, seed=seed, rotation="so3")
+    picked, seen = [], {}
+    for i, rec in enumerate(ds.records):
+        if seen.get(rec.category, 0) < per_category:
+            seen[rec.category] = seen.get(rec.category, 0) + 1
+            picked.append(i)
+    return ds.batch(np.array(picked), epoch=0)
+
+
+def export_samples(name: str, split: str = "test", per_category: int = 2, seed: int = 2024,
+                   data_root: str | None = None, root: str | None = None) -> str:
+    """Re-write ``samples.npz`` (:func:`pick_samples` of the checkpoint's own benchmark) and
+    ``reference.npz`` of the shipped checkpoint ``name`` (under ``root`` instead of the
+    package's ``pretrained/``), leaving the checkpoint itself as it is: after the benchmark
+    is regenerated, the stored samples are drawn again from its held-out split. Returns
+    the checkpoint's folder."""
+    dest = os.path.join(root or os.path.dirname(os.path.abspath(pretrained.__file__)), name)
+    _, config = load_checkpoint(os.path.join(dest, "checkpoint"))
+    _write_samples(dest, pick_samples(config, split, per_category, seed, root=data_root))
+    _write_reference(dest)
+    return dest
+
+
+def main(argv=None):
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m jax_assembly.train.export",
+        description="Re-draw the stored samples (samples.npz) and the reference outputs (reference.npz) of "
+                    "shipped checkpoints from their benchmark's held-out split; the checkpoints are not changed.")
+    p.add_argument("names", nargs="+", help="shipped checkpoint names (e.g. mating fracture)")
+    p.add_argument("--data-root", help="benchmark folder (default: each checkpoint's data.root, from the "
+                   "repository root)")
+    p.add_argument("--root", help="folder holding the checkpoints (default: the package's pretrained/)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--per-category", type=int, default=2)
+    p.add_argument("--seed", type=int, default=2024)
+    args = p.parse_args(argv)
+    for name in args.names:
+        print(export_samples(name, args.split, args.per_category, args.seed, data_root=args.data_root,
+                           root=args.root))
+
+
+if __name__ == "__main__":
+    main()
