@@ -3,9 +3,11 @@ sees with fresh surface samples and fresh SO(3) rotations at every step."""
 import dataclasses
 import math
 
+import jax
+import numpy as np
 
 from jax_assembly import presets
-from jax_assembly.train import evaluate, summarize, train
+from jax_assembly.train import create_state, evaluate, summarize, train
 from jax_assembly.train.data import DatasetBatchSource, ensure_benchmark, eval_batches, open_split
 
 CHANCE_GD = math.pi / 2 + 2 / math.pi  # mean geodesic distance between two Haar-random rotations
@@ -24,25 +26,50 @@ def _tiny_probe(root, **model):
     )
 
 
-def _probe_gd(tmp_path, **model):
+def _centre_rmse_t(batches):
+    """RMSE(T) of the centre predictor (every part's centroid at the object's centre: the
+    loader centres each part, so ``t = 0``), averaged like the metrics (parts, then objects)."""
+    per_object = []
+    for b in batches():
+        m = np.asarray(b["mask"])
+        keep = m.any(1)
+        e = np.sqrt(np.mean(np.asarray(b["trans"], np.float64) ** 2, axis=-1))
+        per_object.extend((np.sum(e * m, 1)[keep] / m.sum(1)[keep]).tolist())
+    return float(np.mean(per_object))
+
+
+def _probe(tmp_path, **model):
+    """Train the tiny probe; the scores on fresh samples of its parts after training and
+    before it (the initial parameters of the same seed), and the centre predictor's RMSE(T)."""
     cfg = _tiny_probe(tmp_path / "data", **model)
     ensure_benchmark(cfg.data, log=lambda *_: None, progress=False)
     source = DatasetBatchSource(open_split(cfg.data, "train", seed=0), cfg.data.batch_size)
     state = train(cfg, str(tmp_path / "run"), source, None, progress=False, log=lambda *_: None)
-    fresh = open_split(cfg.data, "train", seed=777)  # other points, other rotations
-    s = summarize(evaluate(state.params, cfg, eval_batches(fresh, 2, epochs=4)()))
-    return s["overall"]["gd"]
+    fresh = eval_batches(open_split(cfg.data, "train", seed=777), 2, epochs=4)  # other points, other rotations
+    after = summarize(evaluate(state.params, cfg, fresh()))["overall"]
+    before = summarize(evaluate(create_state(jax.random.PRNGKey(cfg.train.seed), cfg).params, cfg, fresh()))["overall"]
+    return after, before, _centre_rmse_t(fresh)
+
+
+def _probe_gd(tmp_path, **model):
+    return _probe(tmp_path, **model)[0]["gd"]
 
 
 def test_probe_learns_rotations_under_resampling(tmp_path):
-    """4 parts (2 cuts of one Bracket), 128 fresh points each per step, 500 steps: the mean
-    geodesic error on fresh samples and rotations must fall below half of chance (1.1 rad).
+    """4 parts (2 cuts of one Bracket), 128 fresh points each per step, 500 steps, scored on
+    fresh samples and rotations: the mean geodesic error falls below half of the untrained
+    model's on the same samples (and below half of chance), the translations beat the centre
+    predictor, and some parts are placed (PA > 0).
 
-    Measured on a 2-core machine: this recipe ends at 0.94 rad (0.85 with the part correlation
-    on and the squared translation loss only). The model this project had before
+    Measured on a 2-core machine: this recipe ends at 0.84 rad against 1.93 for its initial
+    parameters, RMSE(T) 8.5e-2 against the centre predictor's 12.1e-2, PA 6.3 % (earlier:
+    0.94 rad, and 0.85 with the part correlation on and the squared translation loss only). The model this project had before
     (``_probe_gd(tmp_path, encoder="vn", rot_head="vn", head_trans="invariant", corr=True)``,
     the VN-DGCNN encoder with the VN head, the same budget and widths) ends at 1.93 rad, so
     the test fails on it; at 250 steps and 96 points the recipe itself only reached 1.23.
     """
-    gd = _probe_gd(tmp_path)
-    assert gd < 0.5 * CHANCE_GD, gd
+    after, before, centre = _probe(tmp_path)
+    assert after["gd"] < 0.5 * before["gd"], (after, before)
+    assert after["gd"] < 0.5 * CHANCE_GD, after
+    assert after["rmse_t"] < 0.8 * centre, (after, centre)
+    assert after["pa"] > 0, after
