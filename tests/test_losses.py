@@ -48,6 +48,16 @@ def test_embedding_term_in_both_frames():
     assert float(losses.embedding_loss(H, jnp.sum(H, 1), mask)) == pytest.approx(0.0, abs=1e-6)
     # a padded part does not enter the sum
     assert float(losses.embedding_loss(H, H[:, 0], jnp.array([[True, False]]))) == pytest.approx(0.0, abs=1e-6)
+    # by hand: H_0 = (1, 0, 0), H_1 = (0, 2, 0), F = (1, 1, 1), one feature vector each
+    H = jnp.array([[[[1.0, 0.0, 0.0]], [[0.0, 2.0, 0.0]]]])
+    F = jnp.array([[[1.0, 1.0, 1.0]]])
+    both, first = jnp.array([[True, True]]), jnp.array([[True, False]])
+    # sum (1, 2, 0) - F = (0, 1, -1): mean of squares 2 / 3; part 0 alone: (0, -1, -1), 2 / 3
+    assert float(losses.embedding_loss(H, F, both)) == pytest.approx(2 / 3, rel=1e-6)
+    assert float(losses.embedding_loss(H, F + jnp.array([0.0, 0.0, 1.0]), first)) == pytest.approx(5 / 3, rel=1e-6)
+    # with R_0 a quarter turn about z (x -> y) and R_1 = I: sum (0, 3, 0) - F = (-1, 2, -1): 6 / 3
+    R = jnp.asarray(np.stack([_rz(np.pi / 2), np.eye(3, dtype=np.float32)])[None])
+    assert float(losses.embedding_loss(H, F, both, R)) == pytest.approx(2.0, rel=1e-6)
 
 
 def test_adversarial_terms():

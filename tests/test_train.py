@@ -6,10 +6,12 @@ import os
 import subprocess
 import sys
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 import jax_assembly as ja
 from jax_assembly import losses
@@ -17,6 +19,7 @@ from jax_assembly.train import objective
 from jax_assembly.train import (ArrayBatchSource, NonFiniteLossError, create_state, disc_step, gen_step,
                                 load_checkpoint, train)
 from jax_assembly.batch import BATCH_KEYS
+from jax_assembly.testing import float32_atol
 from conftest import bar_samples, tiny_config
 
 
@@ -357,6 +360,13 @@ def test_best_azimuth_undoes_a_rotation_of_the_whole_object_about_z():
     np.testing.assert_allclose(np.asarray(R2)[:3][m], np.asarray(Rg)[:3][m], atol=1e-5)
     np.testing.assert_allclose(np.asarray(t2)[:3][m], np.asarray(tg)[:3][m], atol=1e-5)
     np.testing.assert_allclose(np.asarray(R2)[3], np.asarray(Rp)[3])  # not flagged: unchanged
+    # a turn of the whole prediction about x (no translations) is not an azimuth: it comes back
+    # unchanged (the closed form's angle is exactly 0 there: M = P Rx has M_xy = M_yx = 0)
+    Rx = jnp.asarray(Rotation.from_rotvec([0.9, 0.0, 0.0]).as_matrix(), jnp.float32)
+    Rq = jnp.einsum("ij,bpjk->bpik", Rx, Rg)
+    zero = jnp.zeros_like(tg)
+    R3, t3 = losses.best_azimuth(Rq, zero, Rg, zero, mask, jnp.ones(B, bool))
+    chex.assert_trees_all_close((R3, t3), (Rq, zero), rtol=0.0, atol=float32_atol(1.0, depth=2, width=3 * P))
     # a rotation about another axis is not undone, and the loss then stays positive
     cfg = tiny_config()
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, te=False, adv=False, recon=False))
