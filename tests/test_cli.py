@@ -4,9 +4,11 @@ import os
 import subprocess
 import sys
 
+import chex
 import pytest
 
 from jax_assembly.cli import eval_main, train_main
+from jax_assembly.testing import float32_atol
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -18,6 +20,26 @@ def run(tmp_path_factory):
     args = ["--config", os.path.join(ROOT, "configs", "smoke.py"), "--workdir", workdir,
             "--set", f"data.root={base / 'data'}", "--no-progress"]
     return base, workdir, args
+
+
+def _validate(checkpoint):
+    """A checkpoint's metrics on the validation batches bin/train evaluates on (its config's
+    eval split, sampled with bin/train's seed 12345)."""
+    from jax_assembly.train import evaluate, load_checkpoint, summarize
+    from jax_assembly.train.data import eval_batches, open_split
+    params, cfg = load_checkpoint(checkpoint)
+    d = cfg.data
+    val = eval_batches(open_split(d, d.eval_split, seed=12345, rotation=d.eval_rotation), d.eval_batch_size,
+                       cfg.train.eval_samples)
+    return summarize(evaluate(params, cfg, val()))["overall"]
+
+
+def _assert_same_metrics(got, want):
+    """One evaluation written to JSON and repeated: the same float32 means (a few roundings of
+    each metric's size; JSON keeps every digit)."""
+    assert set(got) == set(want)
+    chex.assert_trees_all_close({k: float(v) for k, v in got.items()}, {k: float(v) for k, v in want.items()},
+                                rtol=float32_atol(1.0, depth=4, width=32), atol=1e-7)
 
 
 def test_train_end_to_end_prints_table_and_writes_outputs(run, capsys):
@@ -33,6 +55,17 @@ def test_train_end_to_end_prints_table_and_writes_outputs(run, capsys):
     res = json.load(open(os.path.join(workdir, "results.json")))
     assert 0.0 <= res["overall"]["pa"] <= 1.0 and res["per_category"]
     assert os.path.isdir(os.path.join(workdir, "checkpoints", "4"))
+    # results.json is the final validation: the step-4 checkpoint evaluated again gives it; the
+    # best checkpoint (what bin/eval --workdir reads) is the best validation record's step
+    # and gives that record
+    final = _validate(os.path.join(workdir, "checkpoints", "4"))
+    _assert_same_metrics(res["overall"], final)
+    val = [r for r in recs if r["split"] == "val"]
+    assert [r["step"] for r in val] == [2, 4]
+    best = max(val, key=lambda r: (r["pa"], -r["cd"], -r["step"]))
+    from jax_assembly.train.checkpoint import resolve_checkpoint_dir
+    assert os.path.basename(resolve_checkpoint_dir(workdir)) == str(best["step"])
+    _assert_same_metrics({k: best[k] for k in final}, _validate(workdir))
     # running again finds the finished run and resumes from its last step
     train_main(args)
     assert "resumed from step 4" in capsys.readouterr().out
