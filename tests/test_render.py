@@ -200,11 +200,19 @@ def test_assembly_comparison_inputs_are_spread_apart(tmp_path):
         assert _colour_count(left, rgb, smin=0.5) > 20
 
 
-def test_three_panel_render_is_fast(tmp_path):
-    inputs, rot_gt, trans_gt = _assembly()
-    t0 = time.perf_counter()
-    render.render_assembly_comparison(tmp_path / "f.png", inputs, None, rot_gt, trans_gt, rot_gt, trans_gt)
-    assert time.perf_counter() - t0 < 2.0
+def test_panels_draw_one_artist_each_and_cap_the_mesh_faces():
+    """What keeps the renders fast (their wall-clock time belongs to bin/bench, not to a test
+    on a loaded machine): all point clouds of a panel are one scatter, whatever the number of
+    parts, and all meshes one collection of at most ``max_faces`` faces."""
+    inputs, _, _ = _assembly()
+    ax = render.render_parts(None, inputs)
+    assert len(ax.collections) == 1
+    assert len(ax.collections[0].get_offsets()) == inputs.shape[0] * inputs.shape[1]
+    sphere = trimesh.creation.icosphere(subdivisions=5)          # 20480 faces each
+    ax = render.render_parts(None, [sphere, sphere.copy().apply_translation([3, 0, 0])], max_faces=3000)
+    assert len(ax.collections) == 1
+    faces = len(ax.collections[0].get_facecolor())
+    assert 2900 <= faces <= 3000, faces
 
 
 def test_rendering_leaves_the_users_backend_alone(tmp_path):
