@@ -195,27 +195,47 @@ def test_smoke_training_lowers_the_loss(tmp_path, data):
 
 
 def test_interrupted_and_resumed_run_gives_the_same_losses(tmp_path, data):
-    cfg = tiny_config(steps=6, log_every=1, ckpt_every=3)
+    """A run with a warm-up, a cosine schedule, clipping and validation every 2 steps, stopped
+    at step 3 and resumed, against the same run uninterrupted: the same losses, learning
+    rates, parameters, validation records and best checkpoint (restored schedule position,
+    optimiser moments, best-checkpoint history)."""
+    cfg = tiny_config(steps=6, log_every=1, ckpt_every=3, eval_every=2, lr=3e-3, schedule="cosine",
+                      warmup_steps=2, clip_norm=1.0)
     src = lambda: ArrayBatchSource({k: data[k] for k in BATCH_KEYS}, batch_size=4, seed=0)
+    val = lambda: [{k: data[k][4:8] for k in BATCH_KEYS + ("category", "sample_id")}]
     a, b = str(tmp_path / "a"), str(tmp_path / "b")
-    full = train(cfg, a, src(), progress=False, log=lambda s: None)
-    train(cfg, b, src(), progress=False, log=lambda s: None, stop_at=3)
+    full = train(cfg, a, src(), val, progress=False, log=lambda s: None)
+    train(cfg, b, src(), val, progress=False, log=lambda s: None, stop_at=3)
     logs = []
-    resumed = train(cfg, b, src(), progress=False, log=logs.append)
+    resumed = train(cfg, b, src(), val, progress=False, log=logs.append)
     assert any("resumed from step 3" in s for s in logs)
     ra, rb = _records(a), _records(b)
     assert [r["step"] for r in rb] == [1, 2, 3, 4, 5, 6]
+    assert "lr" in ra[0] and len({r["lr"] for r in ra}) == 6  # the schedule moves at every step
+    # the same program on the same inputs: equal up to float32 roundings of each value's size
+    # (the steps after the resume run in another compiled call)
+    rtol = float32_atol(1.0, depth=8, width=32)
     for x, y in zip(ra, rb):
-        for k in x:
-            if k.startswith("loss"):
-                np.testing.assert_allclose(y[k], x[k], rtol=1e-6, err_msg=f"{k} at step {x['step']}")
+        chex.assert_trees_all_close({k: v for k, v in y.items() if k.startswith(("loss", "lr"))},
+                                    {k: v for k, v in x.items() if k.startswith(("loss", "lr"))},
+                                    rtol=rtol, atol=0.0, custom_message=f"step {x['step']}")
     assert _trees_equal(full.params, resumed.params)
+    va, vb = _records(a, "val"), _records(b, "val")
+    assert [r["step"] for r in va] == [r["step"] for r in vb] == [2, 4, 6]
+    for x, y in zip(va, vb):
+        chex.assert_trees_all_close({k: v for k, v in y.items() if isinstance(v, float) and k != "time"},
+                                    {k: v for k, v in x.items() if isinstance(v, float) and k != "time"},
+                                    rtol=rtol, atol=1e-7, custom_message=f"val at step {x['step']}")
+    from jax_assembly.train.checkpoint import resolve_checkpoint_dir
+    best_a, best_b = (resolve_checkpoint_dir(w) for w in (a, b))
+    assert os.path.basename(best_a) == os.path.basename(best_b) and os.path.basename(os.path.dirname(best_b)) == "best"
+    assert _trees_equal(load_checkpoint(best_a)[0], load_checkpoint(best_b)[0])
     # the checkpoint reloads for inference with its config, without the training code path
-    params, config = load_checkpoint(b)
+    params, config = load_checkpoint(os.path.join(b, "checkpoints"))
     assert config == cfg
     pts, mask = data["points"][:2], data["mask"][:2]
-    np.testing.assert_allclose(np.asarray(ja.assemble(params, pts, mask, config)[0]),
-                               np.asarray(ja.assemble(resumed.params, pts, mask, cfg)[0]), atol=1e-6)
+    chex.assert_trees_all_close(ja.assemble(params, pts, mask, config), ja.assemble(resumed.params, pts, mask, cfg),
+                                rtol=0.0, atol=float32_atol(1.0, depth=8, width=32))
 
 
 def test_non_finite_loss_aborts_naming_the_term(tmp_path, data):
