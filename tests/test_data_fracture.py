@@ -122,22 +122,41 @@ def test_every_written_piece_reads_back_as_one_closed_solid(tmp_path, monkeypatc
     volume of one body, above the volume floor. With the in-memory acceptance check alone
     (before pieces were judged as written) seeds 5-7 here left 8-19 of about 340 fracture
     pieces as two bodies touching at a vertex, which reads back as not watertight."""
-    from pathlib import Path
-
-    from jax_assembly.data import cuts, generate as gen, shapes
-    from jax_assembly.data.meshutil import read_obj
+    from jax_assembly.data import generate as gen, shapes
     monkeypatch.setattr(shapes, "_SEG", 12)
     monkeypatch.setattr(gen, "_SHAPE_CACHE", {})
     monkeypatch.setattr(fr, "_NOISE_GRID_MAX", 16)
     kw = dict(val_fraction=0.0, test_fraction=0.0, workers=1, progress=False)
     gen.generate_benchmark("fracture", tmp_path, 14, seed=6, cuts_per_shape=4, min_parts=4, max_parts=8, **kw)
     gen.generate_benchmark("mating", tmp_path, 14, seed=6, cuts_per_shape=2, **kw)
-    for task, floor, expect in (("fracture", 0.02, 300), ("mating", cuts.MIN_VOLUME_FRACTION, 40)):
-        files = sorted(Path(tmp_path, task).rglob("piece_*.obj"))
-        assert len(files) >= expect
+    _assert_pieces_are_closed_solids(tmp_path, 300, 40)
+
+
+def _assert_pieces_are_closed_solids(root, fracture_pieces, mating_parts):
+    """Every piece file under ``root`` read back with trimesh: a closed, consistently oriented
+    volume of one body, above its task's volume floor; at least the given counts, and pieces
+    of all 14 categories."""
+    from pathlib import Path
+
+    from jax_assembly.data import cuts, shapes
+    from jax_assembly.data.meshutil import read_obj
+    for task, floor, expect in (("fracture", 0.02, fracture_pieces), ("mating", cuts.MIN_VOLUME_FRACTION, mating_parts)):
+        files = sorted(Path(root, task).rglob("piece_*.obj"))
+        assert len(files) >= expect, (task, len(files))
+        assert {p.parent.parent.parent.name for p in files} == set(shapes.CATEGORIES), task
         for path in files:
             total = mesh_volume(*read_obj(path.parent.parent / "object.obj"))
             mesh = trimesh.load(path, force="mesh")
             assert mesh.is_volume, path
             assert len(mesh.split(only_watertight=False)) == 1, path
             assert mesh.volume >= floor * total * (1 - 1e-9), path
+
+
+def test_pieces_at_the_real_resolution_read_back_as_closed_solids(tmp_path):
+    """The same check at the benchmark's own mesh resolution (nothing lowered), one sample per
+    category and task: a fracture into 2..8 pieces and a two-part cut of each of the 14."""
+    from jax_assembly.data import generate as gen
+    kw = dict(val_fraction=0.0, test_fraction=0.0, workers=1, progress=False)
+    gen.generate_benchmark("fracture", tmp_path, 14, seed=11, cuts_per_shape=1, min_parts=2, max_parts=8, **kw)
+    gen.generate_benchmark("mating", tmp_path, 14, seed=11, cuts_per_shape=1, **kw)
+    _assert_pieces_are_closed_solids(tmp_path, 14 * 2, 14 * 2)
