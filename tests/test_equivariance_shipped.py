@@ -23,11 +23,12 @@ The tolerance is the worst case of float32 roundings along the network
 (:func:`jax_assembly.testing.float32_atol`, ``DEPTH`` layers of sums of ``N`` terms) times
 ``1 / gap``: 4.9e-4 / gap, far below what a broken contract gives (a transposed rotation, a
 frame of the wrong handedness, a frame-free network: errors of 1 to 2.8). The error
-distribution by the eigenvalue gap is printed (``pytest -s``). On the generator-1.2 samples:
-mating, largest error 7.8e-5 over 54 parts (3.2e-5 at gaps 0.02-0.05, 1.2e-5 below 0.02),
-2 of 56 parts changed their kNN graph (the worst by 0.12); fracture, 1.7e-4 over 138 parts,
-7.4e-5 at gaps below 0.02; squeezed to gaps 1e-2 / 3e-3, at most 1.1e-4 / 2.5e-4 (mating)
-and 1.2e-3 / 1.4e-3 (fracture).
+distribution by the eigenvalue gap is printed (``pytest -s``). On the generator-1.3 samples:
+mating, largest error 5.9e-5 over 56 parts (5.9e-5 at the one gap below 0.02, 2.7e-5 at
+gaps 0.02-0.05); fracture, 1.6e-4 over 130 parts (7.4e-5 below 0.02, 6.0e-5 at 0.02-0.05);
+squeezed to gaps 1e-2 / 3e-3, at most 8.3e-4 (both models), against tolerances of 0.05 and
+0.16 there; no part changed its kNN graph (on the generator-1.2 samples 2 of 56 mating parts
+did, the worst by 0.12); the frame-free network: median 2.8.
 """
 import dataclasses
 import os
