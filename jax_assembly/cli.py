@@ -12,6 +12,18 @@ __all__ = ["setup_runtime", "is_preset_name", "resolve_config", "train_main", "e
            "make_data_main"]
 
 
+def _generator_version(dcfg) -> str | None:
+    """The generator version recorded in a synthetic benchmark's manifest (None for other data)."""
+    import json
+
+    manifest = os.path.join(dcfg.root, f"{dcfg.subset_name}.generator.json")
+    try:
+        with open(manifest, encoding="utf-8") as fh:
+            return json.load(fh).get("generator_version")
+    except (OSError, ValueError):
+        return None
+
+
 def setup_runtime(cache_dir: str | None = None):
     """Persistent XLA compilation cache (recompiles only when the program changes) and quiet logs."""
     import jax
@@ -146,7 +158,7 @@ def eval_main(argv=None):
     summary["meta"] = {"checkpoint": _portable(args.workdir), "checkpoint_dir": _portable(step_dir),
                        "split": args.split, "rotation": rotation,
                        "data": _portable(d.root), "subset": d.subset_name, "rot_head": config.model.rot_head,
-                       "encoder": config.model.encoder}
+                       "encoder": config.model.encoder, "generator_version": _generator_version(d)}
     if args.equivariance:
         from .train.evaluate import assembly_equivariance
         summary["equivariance"] = assembly_equivariance(params, config, eval_batches(ds, bs)())
