@@ -53,16 +53,18 @@ class FreshBars:
 
 
 def test_training_carries_over_to_unseen_objects(tmp_path):
-    """The recipe at tiny widths, 200 steps of 8 fresh objects: on 16 objects it never saw
+    """The recipe at tiny widths, 120 steps of 8 fresh objects: on 16 objects it never saw
     the mean geodesic error falls well below the untrained model's on the same objects, and
-    some pieces are placed. Measured: GD 1.13 rad against 2.20 untrained (1.13 / 2.20 = 0.51),
-    PA 23 % against 0; on 16 of its training objects 0.90 rad."""
+    some pieces are placed. Measured: GD 1.09 rad against 2.20 untrained (ratio 0.50), PA
+    21 % against 0; on 16 of its training objects 1.20 rad and 28 %: no memorisation gap.
+    Training on each object's rotations taken from another object of its batch (a label
+    mix-up) ends at 2.30 rad and fails."""
     c = presets.probe()
     cfg = dataclasses.replace(
         c,
         model=dataclasses.replace(c.model, k=8, feat_dim=16, fa_channels=16, fa_width=32, vn_head_channels=(16, 8)),
         data=dataclasses.replace(c.data, num_points=N, max_parts=P, batch_size=8, eval_batch_size=16),
-        train=dataclasses.replace(c.train, steps=200, lr=3e-3, warmup_steps=10, log_every=200, eval_every=0,
+        train=dataclasses.replace(c.train, steps=120, lr=3e-3, warmup_steps=10, log_every=120, eval_every=0,
                                   ckpt_every=0))
     unseen = tapered_bars(16, seed=1)   # seeds 1000.. train; no object is shared
     state = train(cfg, str(tmp_path / "run"), FreshBars(), None, progress=False, log=lambda *_: None)
