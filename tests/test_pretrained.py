@@ -1,4 +1,5 @@
 """The shipped checkpoints load by name and reproduce their stored reference outputs."""
+import json
 import os
 import subprocess
 import sys
@@ -51,8 +52,22 @@ def test_default_bin_assemble_works_out_of_the_box(tmp_path):
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "checkpoint 'mating'" in res.stdout
+    out = str(frag) + "_assembled"
     for f in ("assembled.ply", "poses.json", "before_after.png"):
-        assert os.path.isfile(os.path.join(str(frag) + "_assembled", f))
+        assert os.path.isfile(os.path.join(out, f))
+    # the written poses are rotations and give the written mesh (whether the shipped model
+    # assembles this box is not asserted; tests/test_assemble.py checks the files restore a
+    # known object when the poses are right)
+    doc = json.load(open(os.path.join(out, "poses.json")))
+    assert doc["checkpoint"].startswith("mating") and sorted(doc["poses"]) == ["a.obj", "b.stl"]
+    posed = []
+    for name in ("a.obj", "b.stl"):
+        R, t = np.array(doc["poses"][name]["R"]), np.array(doc["poses"][name]["t"])
+        chex.assert_trees_all_close((R @ R.T, np.linalg.det(R)), (np.eye(3), 1.0), atol=float32_atol(1.0, depth=3, width=3))
+        posed.append(trimesh.load(str(frag / name), process=False).vertices @ R.T + t)
+    written = trimesh.load(os.path.join(out, "assembled.ply"), process=False).vertices
+    size = float(np.ptp(np.concatenate(posed), axis=0).max())
+    chex.assert_trees_all_close(np.asarray(written), np.concatenate(posed), rtol=0.0, atol=float32_atol(size, depth=2, width=3))
 
 
 def test_checkpoint_dirs_resolve_from_shipped_names():
