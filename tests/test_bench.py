@@ -2,8 +2,11 @@
 import json
 import math
 import os
+import re
 import subprocess
 import sys
+
+import chex
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -24,6 +27,19 @@ def test_bench_quick_writes_valid_json(tmp_path):
     assert doc["peak_rss_gb"]["train_step"] > 0 and doc["matmul_peak_gflops_per_s"] > 0
     assert doc["machine"]["backend"] == "cpu" and doc["config"]["quick"] is True and doc["config"]["encoder"] == "fa"
     assert "train step" in res.stdout and "GFLOP/s" in res.stdout
+    # the derived figures are what they are defined as, from the measured ones
+    for section in ("train_8_parts", "train_2_parts"):
+        s = doc[section]
+        B, P, N = (int(w) for w in re.fullmatch(r"(\d+) objects x (\d+) parts x (\d+) points", s["batch"]).groups())
+        assert B > 0 and P > 0 and N > 0
+        derived = {"step_per_part_s": s["step_s"] / (B * P), "step_per_object_s": s["step_s"] / B,
+                   "backward_over_forward": (s["forward_backward_s"] - s["forward_s"]) / s["forward_s"],
+                   "step_gflops_per_s": s["step_gflop"] / s["step_s"],
+                   "fraction_of_matmul_peak": s["step_gflops_per_s"] / doc["matmul_peak_gflops_per_s"]}
+        chex.assert_trees_all_close({k: s[k] for k in derived}, derived, rtol=1e-12, atol=0.0)
+        assert s["step_gflop"] > 0  # XLA's count of the compiled step, not a timing
+    chex.assert_trees_all_close(doc["loading_fraction_of_step"], doc["loading_s_per_batch"] / doc["train_8_parts"]["step_s"],
+                                rtol=1e-12, atol=0.0)
     # --set changes what is measured, and the JSON says so
     assert doc["config"]["fa_width"] == 12 and doc["config"]["overrides"] == ["model.fa_width=12"]
 
