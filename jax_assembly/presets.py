@@ -5,7 +5,7 @@ in code (``presets.get("mating")``).
 
 Budgets are sized for a 2-core CPU. Each preset's docstring gives its expected training time
 on the 2-core development machine (no GPU) and what it reaches, with the results file that
-backs the figure (docs/results/, measured on generator 1.2's test split unless said);
+backs the figure (docs/results/; on generator 1.2's test split unless said);
 ``bin/train --config NAME`` runs a preset by name, from any directory.
 
 The ablations (``no_corr``, ``no_te``, ``no_adv``, ``baseline``) follow one rule for their
@@ -77,7 +77,8 @@ def mating() -> Config:
 
     Expected: 24000 steps, about 92 minutes of training at 0.23 s per step on 2 cores (data
     generation, about 5 minutes, on first use). This is the run shipped as ``mating``: test PA
-    21.8 %, PA* 34.5 %, GD 1.73 rad (docs/results/shipped/mating/mating_24k.test.json)."""
+    21.8 %, PA* 34.5 %, GD 1.73 rad (docs/results/shipped/mating/mating_24k.test.json); on
+    generator 1.3's test split PA 20.5 %, PA* 32.4 %, GD 1.73 rad (mating_24k.gen13.test.json)."""
     return _benchmark("mating", "mating", 2, 8, 8, RECIPE_MODEL, steps=MATING_STEPS)
 
 
@@ -88,7 +89,8 @@ def fracture() -> Config:
     does not learn at this budget (2000 steps: test PA 0.8 %, chance 0.6 %;
     docs/results/fracture/fracture_v3.test.json). The shipped ``fracture`` model is this preset
     at encoder widths 16/64, warm-started from a mating run (``train.init_from``), 5000 steps
-    at peak lr 3e-4, 25 minutes: test PA 4.5 % (docs/results/shipped/fracture/); its command
+    at peak lr 3e-4, 25 minutes: test PA 4.5 % (generator 1.3's test split: 4.4 %;
+    docs/results/shipped/fracture/); its command
     is in jax_assembly/pretrained/fracture/README.md."""
     return _benchmark("fracture", "fracture", 8, 4, 8, RECIPE_MODEL, steps=FRACTURE_STEPS)
 

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tolerances import reorder_atol, scale_of
+from jax_assembly.testing import float32_atol as reorder_atol
 
 import jax_assembly as ja
 from jax_assembly import geometry as g
@@ -21,6 +21,12 @@ N = 48
 DEPTH = 10  # layers of the tiny network, encoder and head, that a reordered sum passes through
 
 
+def scale_of(x) -> float:
+    """A quantity's size for its tolerance: its largest entry (at least 1e-3, so a quantity that
+    is all near zero is not held to a tolerance below its own rounding noise)."""
+    return max(1e-3, float(jnp.max(jnp.abs(jnp.asarray(x)))))
+
+
 def _close(got, want, width=N, what=""):
     """``got == want`` up to the rounding of a reordered float32 computation of their size."""
     atol = reorder_atol(scale_of(want), depth=DEPTH, width=width)
@@ -29,8 +35,8 @@ def _close(got, want, width=N, what=""):
 
 def _assert_same_poses(got, want, what):
     """Two float32 evaluations of the same poses (rot, trans) in another summation order: equal to
-    the worst-case accumulated rounding of their size (tests/tolerances.py): the widest sum is the
-    mean over the N points of a part."""
+    the worst-case accumulated rounding of their size (``float32_atol``: depth x width roundings,
+    not one machine's output); the widest sum is the mean over the N points of a part."""
     for key in ("rot", "trans"):
         atol = reorder_atol(scale_of(want[key]), depth=DEPTH, width=N)
         chex.assert_trees_all_close(got[key], want[key], rtol=0.0, atol=atol, custom_message=f"{what}: {key}")
