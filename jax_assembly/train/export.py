@@ -45,7 +45,7 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
              f"Config `{config.name}` (rot_head={config.model.rot_head}, encoder={config.model.encoder}); "
              f"the checkpoint of step {step} of a {config.train.steps}-step run on the synthetic "
              f"`{config.data.subset_name}` benchmark "
-             f"({config.data.min_parts}..{config.data.max_parts} parts, {config.data.num_points} points per part).",
+             f"({_part_count(config.data)}, {config.data.num_points} points per part).",
              "", "Training command (from the repository root):", "", "    " + command, ""]
     if note:
         lines += [note, ""]
@@ -54,13 +54,27 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
         head = "| | " + " | ".join(t for _, t, _ in TABLE_COLUMNS) + " |"
         sep = "|---" * (len(TABLE_COLUMNS) + 1) + "|"
         row = lambda label, r: f"| {label} | " + " | ".join(f"{r[k] * s:.2f}" for k, _, s in TABLE_COLUMNS) + " |"
-        split = res.get("meta", {}).get("split", "val")
-        lines += [f"`bin/eval --split {split}` (full SO(3) input rotations):", "", head, sep,
+        meta = res.get("meta", {})
+        split, version = meta.get("split", "val"), meta.get("generator_version")
+        where = f"; generator {version}'s {split} split" if version else ""
+        lines += [f"`bin/eval --split {split}` (full SO(3) input rotations{where}):", "", head, sep,
                   row("overall", res["overall"])]
         lines += [row(c, v) for c, v in res["per_category"].items()]
     with open(os.path.join(dest, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     return dest
+
+
+def _part_count(dcfg) -> str:
+    """``"2 parts"`` or ``"2..8 parts"``: the part counts of a benchmark, for its README.
+
+    Examples:
+        >>> from jax_assembly.config import DataConfig
+        >>> _part_count(DataConfig(min_parts=2, max_parts=2)), _part_count(DataConfig(min_parts=2, max_parts=8))
+        ('2 parts', '2..8 parts')
+    """
+    lo, hi = dcfg.min_parts, dcfg.max_parts
+    return f"{lo} parts" if lo == hi else f"{lo}..{hi} parts"
 
 
 def _write_reference(dest: str) -> None:
