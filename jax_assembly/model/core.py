@@ -73,7 +73,17 @@ def count_params(tree) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
 
 
-def validate_inputs(parts, mask):
+def validate_inputs(parts, mask, allow_unbatched: bool = False):
+    """Raise ``ValueError`` unless ``parts`` is ``[B, P, N, 3]`` with ``mask`` ``[B, P]`` (or, with
+    ``allow_unbatched``, ``[P, N, 3]`` with ``mask`` ``[P]``); the messages name the shapes the
+    caller used."""
+    if allow_unbatched and parts.ndim == 3:
+        if parts.shape[-1] != 3:
+            raise ValueError(f"parts must be [P, N, 3] (or [B, P, N, 3]), got {list(parts.shape)}")
+        if mask.shape != parts.shape[:1]:
+            raise ValueError(f"mask must be [P] = {list(parts.shape[:1])} for unbatched parts "
+                             f"{list(parts.shape)}, got {list(mask.shape)}")
+        return
     if parts.ndim != 4 or parts.shape[-1] != 3:
         raise ValueError(f"parts must be [B, P, N, 3], got {list(parts.shape)}")
     if mask.shape != parts.shape[:2]:
@@ -230,15 +240,10 @@ def assemble(params, parts, mask, config):
     parts = jnp.asarray(parts, jnp.float32)
     mask = jnp.asarray(mask, bool)
     cfg = model_config(config)
+    validate_inputs(parts, mask, allow_unbatched=True)
     if parts.ndim == 3:
-        if parts.shape[-1] != 3:
-            raise ValueError(f"parts must be [P, N, 3] (or [B, P, N, 3]), got {list(parts.shape)}")
-        if mask.shape != parts.shape[:1]:
-            raise ValueError(f"mask must be [P] = {list(parts.shape[:1])} for unbatched parts "
-                             f"{list(parts.shape)}, got {list(mask.shape)}")
         R, t = _assemble_batched(params, parts[None], mask[None], cfg)
         return R[0], t[0]
-    validate_inputs(parts, mask)
     return _assemble_batched(params, parts, mask, cfg)
 
 
