@@ -433,18 +433,19 @@ def canonical_pose_problem(category: str, verts_Vx3, tol: float = 1e-6) -> str |
         if _mass_low(lo, hi):
             return "Table: the top is not at the top"
         return None
-    if category in ("Bracket", "Column"):
+    if category == "Bracket":
         levels = np.minimum(np.abs(v[:, 2] - lo[2]), np.abs(v[:, 2] - hi[2]))
-        if category == "Bracket" and levels.max() > tol:
+        if levels.max() > tol:
             return "Bracket: not a prism along z (it lies on its side)"
-        if category == "Column":
-            base = v[np.abs(v[:, 2] - lo[2]) < tol]
-            rad = np.hypot(base[:, 0], base[:, 1])
-            tips = base[rad > rad.max() - tol]
-            if len(base) < 6 or not (np.abs(np.arctan2(tips[:, 1], tips[:, 0])) < 1e-3).any():
-                return "Column: no point of its flat base star on +x"
-        elif _is_l_bracket(v) and ext[0] < ext[1] - tol:
+        if _is_l_bracket(v) and ext[0] < ext[1] - tol:
             return f"Bracket: the L's longer arm lies along y ({ext[:2].round(3)})"
+        return None
+    if category == "Column":
+        base = v[np.abs(v[:, 2] - lo[2]) < tol]
+        rad = np.hypot(base[:, 0], base[:, 1])
+        tips = base[rad > rad.max() - tol]
+        if len(base) < 6 or not (np.abs(np.arctan2(tips[:, 1], tips[:, 0])) < 1e-3).any():
+            return "Column: no point of its flat base star on +x"
         return None
     # Stool: the feet are the lowest vertices; one foot's centre lies on +x.
     feet = v[v[:, 2] < lo[2] + 1e-3]
