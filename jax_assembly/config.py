@@ -44,6 +44,12 @@ class ModelConfig:
     fa_branches: str = "average"     # fa encoder: "average" the four sign-flip branches (frame averaging) |
                                      # "hypotheses": pose each branch, keep the best-scored (loss.branch trains
                                      # the score); a part its flips map onto itself still gets a pose
+    part_context: int = 0            # fa encoder: >0 lets the parts see each other: invariant attention across the
+                                     # parts of an object (this many channels) scales and shifts every part's
+                                     # pooled branch features (jax_assembly.model.context); 0 = parts posed alone
+    part_context_heads: int = 4      # attention heads of model.part_context
+    contact_head: bool = False       # fa encoder: per-point logits of "touches another part" (invariant), trained
+                                     # by loss.contact on labels read off the ground-truth assembly
     encoder_chunk: int = 0           # >0: encode parts this many at a time, rematerialised (less memory)
     corr: bool = True                # part correlation H_i (False: the "w/o Corr" ablation)
     corr_residual: bool = False      # H_i = F_i + correlation (keeps the part's own features)
@@ -118,6 +124,9 @@ class LossConfig:
     adv: float = 0.05                # generator adversarial term L_G; 0 also stops training the discriminator
     branch: float = 0.5              # model.fa_branches="hypotheses": cross-entropy of the branch scores
                                      # towards the branch whose pose is closest to the ground truth
+    contact: float = 0.0             # model.contact_head: class-balanced cross-entropy of the contact logits
+    contact_radius: float = 0.04     # a point is a contact point within this distance of another part's points
+                                     # (objects have unit size; 512 points per part are ~0.04 apart)
     azimuth_free: Tuple[str, ...] = ()  # categories whose pose losses take the best rotation of the whole
                                      # predicted object about z first (surfaces of revolution have no azimuth)
     symmetric: str = "none"          # "part" | "object": pose losses take the closest of the turns that map the

@@ -15,7 +15,7 @@ from . import geometry as g
 
 __all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
            "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth",
-           "best_hypothesis", "branch_loss",
+           "best_hypothesis", "branch_loss", "contact_labels", "contact_loss",
            "SYMMETRY_TURNS", "SHARED_RADIUS", "shared_points", "turn_ratios", "self_symmetric", "best_symmetry"]
 
 
@@ -57,6 +57,40 @@ def embedding_loss(H_BxPxfx3, F_whole_Bxfx3, mask_BxP, R_BxPx3x3=None):
     H = H_BxPxfx3 if R_BxPx3x3 is None else jnp.einsum("bpfj,bpij->bpfi", H_BxPxfx3, R_BxPx3x3)
     sum_H = jnp.sum(H * mask_BxP[:, :, None, None], axis=1)
     return jnp.mean((sum_H - F_whole_Bxfx3) ** 2)
+
+
+def contact_labels(gt_BxPxNx3, mask_BxP, radius):
+    """``bool [B, P, N]``: the points of each valid part that lie within ``radius`` of a point
+    of another valid part in the ground-truth assembly (``gt`` = the assembled points), i.e.
+    the fracture surface as the sampled points show it. Parts are compared one at a time
+    (``lax.map``), so memory is ``B x N x P x N``, not its square."""
+    B, P, N, _ = gt_BxPxNx3.shape
+    gt = jax.lax.stop_gradient(gt_BxPxNx3)
+    flat = gt.reshape(B, P * N, 3)
+    owner = jnp.repeat(jnp.arange(P), N)                                   # P*N
+    valid = jnp.repeat(mask_BxP.astype(bool), N, axis=1)                   # B x P*N
+
+    def one(p):
+        d2 = jnp.sum((gt[:, p, :, None, :] - flat[:, None, :, :]) ** 2, -1)   # B x N x P*N
+        other = valid & (owner != p)[None]
+        d2 = jnp.where(other[:, None, :], d2, jnp.inf)
+        return jnp.min(d2, axis=-1) < radius * radius                      # B x N
+
+    labels = jnp.moveaxis(jax.lax.map(one, jnp.arange(P)), 0, 1)           # B x P x N
+    return labels & mask_BxP.astype(bool)[..., None]
+
+
+def contact_loss(logits_BxPxN, labels_BxPxN, mask_BxP):
+    """Class-balanced binary cross-entropy of the per-point contact logits: the mean of the
+    loss over the contact points and the mean over the other points of the valid parts (so
+    the few fracture points weigh as much as the rest)."""
+    m = jnp.broadcast_to(mask_BxP.astype(bool)[..., None], logits_BxPxN.shape)
+    pos = labels_BxPxN & m
+    neg = ~labels_BxPxN & m
+    l_pos = jax.nn.softplus(-logits_BxPxN)   # -log sigmoid(x)
+    l_neg = jax.nn.softplus(logits_BxPxN)    # -log (1 - sigmoid(x))
+    mean = lambda x, w: jnp.sum(jnp.where(w, x, 0.0)) / jnp.maximum(jnp.sum(w), 1)
+    return 0.5 * (mean(l_pos, pos) + mean(l_neg, neg))
 
 
 def generator_adversarial_loss(score_fake_B):

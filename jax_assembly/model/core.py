@@ -9,8 +9,9 @@ import numpy as np
 
 from .._jit import jit
 from ..config import Config, ModelConfig
+from .context import context_apply, context_init, film_apply, film_init
 from .correlation import correlate, g_proj_init, mean_of_other_parts
-from .encoder import encoder_apply, encoder_init, fa_encoder_branches
+from .encoder import encoder_apply, encoder_init, fa_combine, fa_encoder_branches, fa_pool, fa_readout
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
 
 __all__ = ["model_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
@@ -56,9 +57,23 @@ def init_params(key, config):
     if cfg.corr_residual and not cfg.corr:
         raise ValueError("model.corr_residual=True adds the part correlation to F_i, but model.corr is False "
                          "(no correlation to add): set model.corr=True as well")
-    ks = jax.random.split(key, 6)
+    if cfg.contact_head and (cfg.encoder != "fa" or cfg.fa_branches != "average"):
+        raise ValueError("model.contact_head reads the point features of the frame-averaged encoder: it needs "
+                         f"encoder='fa' and fa_branches='average' (got {cfg.encoder!r}, {cfg.fa_branches!r})")
+    if cfg.part_context:
+        clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"),
+                                       ("fa_branches != 'average'", cfg.fa_branches != "average"),
+                                       ("te", cfg.te)) if on]
+        if clash:
+            raise ValueError("model.part_context lets the parts of an object see each other inside the frame-averaged "
+                             "encoder (encoder='fa', fa_branches='average'); it does not combine with " + ", ".join(clash))
+    ks = jax.random.split(key, 7)
     f = cfg.f
     gen = {"encoder": encoder_init(ks[0], cfg), "head": pose_head_init(ks[2], cfg)}
+    if cfg.part_context:
+        g = cfg.fa_mlp[-1] if cfg.fa_mlp else 2 * cfg.fa_width + 1
+        gen["context"] = {"attn": context_init(ks[5], g, cfg.part_context, cfg.part_context_heads),
+                          "film": film_init(ks[6], cfg.part_context, g)}
     if cfg.corr:
         gen["g_proj"] = g_proj_init(ks[1], f)
     if cfg.recon:
@@ -166,6 +181,10 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
         F, inv = encode_parts(gen, jnp.concatenate([centred, whole[:, None]], axis=1), cfg)
         extra["F_whole"] = F[:, -1]
         F, inv = F[:, :-1], inv[:, :-1]
+    elif cfg.part_context or cfg.contact_head:
+        F, inv, contact = _encode_staged(gen, centred, mask, cfg)
+        if contact is not None:
+            extra["contact_logits"] = contact
     else:
         F, inv = encode_parts(gen, centred, cfg)
     H = F
@@ -179,6 +198,22 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid)
     R, trans = _mask_poses(R, trans, mask)
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
+
+
+def _encode_staged(gen, centred_BxPxNx3, mask_BxP, cfg):
+    """The frame-averaged encoder in two stages: every part's pooled branch features
+    (:func:`fa_pool`); with ``model.part_context`` the cross-part context of their branch
+    means scales and shifts them (:mod:`jax_assembly.model.context`); then the read-outs ->
+    ``(F, inv, contact)``: ``[B, P, f, 3]`` twice and the contact logits ``[B, P, N]`` (or
+    ``None`` without ``model.contact_head``)."""
+    g, frames, scale, contact = encode_parts(gen, centred_BxPxNx3, cfg, fa_pool)   # B x P x D x G, ...
+    if cfg.part_context:
+        z = context_apply(gen["context"]["attn"], jnp.mean(g, axis=2), mask_BxP, cfg.part_context_heads)
+        g = film_apply(gen["context"]["film"], z, g)
+    readout = functools.partial(fa_readout, gen["encoder"], cfg=cfg)
+    F_d, inv_d, score_d = jax.vmap(jax.vmap(readout))(g, frames, scale)
+    F, inv = jax.vmap(jax.vmap(fa_combine))(F_d, inv_d, score_d)
+    return F, inv, contact
 
 
 def _mask_poses(R, trans, mask):

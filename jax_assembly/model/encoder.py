@@ -21,7 +21,8 @@ from .. import geometry, graph, vn
 from ..ops import matmul_last
 
 __all__ = ["vn_encoder_init", "vn_encoder_apply", "vn_edge_backbone", "dgcnn_encoder_init", "dgcnn_encoder_apply",
-           "fa_encoder_init", "fa_encoder_apply", "fa_encoder_branches", "encoder_init", "encoder_apply"]
+           "fa_encoder_init", "fa_encoder_apply", "fa_encoder_branches", "fa_pool", "fa_readout", "fa_combine",
+           "encoder_init", "encoder_apply"]
 
 
 # ----------------------------------------------------------------------------- VN-DGCNN
@@ -270,6 +271,8 @@ def fa_encoder_init(key, cfg):
         "to_inv": _dense_init(ks[4], g, f * 3),
         "score": _dense_init(ks[5], g, 1),
     })
+    if cfg.contact_head:
+        params["contact"] = _dense_init(jax.random.fold_in(ks[6], 1), w, 1)
     return params
 
 
@@ -291,7 +294,41 @@ def _fa_branch(params, X_Nx3, idx_Nxk, log_scale):
     h2 = _fa_edge_apply(params["edge2"], h1, idx_Nxk)
     p = params["point"]
     h = jax.nn.leaky_relu(_layer_norm(_dense(jnp.concatenate([X_Nx3, h1, h2], -1), p["w"]), p), 0.2)
-    return jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), log_scale[None]])
+    pooled = jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), log_scale[None]])
+    if "contact" in params:
+        return pooled, _dense(h, params["contact"]["w"])[:, 0] + params["contact"]["b"][0]
+    return pooled, None
+
+
+def fa_pool(params, pts_Nx3, cfg):
+    """The first half of :func:`fa_encoder_branches`: ``(g_DxG, frames_Dx3x3, scale,
+    contact_N)``, each branch's pooled feature (after ``model.fa_mlp``), the branch frames, the
+    RMS radius and, with ``model.contact_head``, every point's contact logit (the mean over the
+    branches of a linear map of its point feature: invariant; else ``None``). The mean of ``g``
+    over the branches is invariant (a rotation permutes the branches)."""
+    frames, scale = _frames(cfg, pts_Nx3)
+    idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)
+    X = jnp.einsum("ni,dij->dnj", pts_Nx3, frames) / scale                  # D x N x 3
+    g, contact = jax.vmap(_fa_branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
+    if "mlp" in params:
+        g = _fa_mlp_apply(params["mlp"], g)
+    return g, frames, scale, (None if contact is None else jnp.mean(contact, axis=0))
+
+
+def fa_readout(params, g_DxG, frames_Dx3x3, scale, cfg):
+    """The second half of :func:`fa_encoder_branches`: the read-outs of the pooled branch
+    features ``g`` -> ``(F_Dxfx3, inv_Dxfx3, score_D)``."""
+    f = cfg.f
+    F_d = (g_DxG @ params["to_F"]["w"] + params["to_F"]["b"]).reshape(-1, f, 3)
+    F_d = jnp.einsum("dfk,dik->dfi", F_d, frames_Dx3x3) * scale             # rotate back: W(g) @ E_d.T
+    inv_d = (g_DxG @ params["to_inv"]["w"] + params["to_inv"]["b"]).reshape(-1, f, 3)
+    return F_d, inv_d, g_DxG @ params["score"]["w"][:, 0] + params["score"]["b"][0]
+
+
+def fa_combine(F_Dxfx3, inv_Dxfx3, score_D):
+    """The softmax(score)-weighted sums over the branches -> ``(F_fx3, inv_fx3)``."""
+    pi = jax.nn.softmax(score_D)
+    return jnp.einsum("d,dfi->fi", pi, F_Dxfx3), jnp.einsum("d,dfi->fi", pi, inv_Dxfx3)
 
 
 def fa_encoder_branches(params, pts_Nx3, cfg):
@@ -302,19 +339,9 @@ def fa_encoder_branches(params, pts_Nx3, cfg):
     feature ``g_d``, read out as ``F_d = W_F(g_d) @ E_d.T`` (``f x 3``), ``inv_d = W_I(g_d)``
     and a score ``s_d``. A rotation of the input rotates every ``F_d`` and permutes the
     branches; ``inv_d`` and ``s_d`` are invariant. The kNN graph (on the points themselves)
-    is the same for every branch.
+    is the same for every branch. (:func:`fa_pool` then :func:`fa_readout`.)
     """
-    frames, scale = _frames(cfg, pts_Nx3)
-    idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)
-    X = jnp.einsum("ni,dij->dnj", pts_Nx3, frames) / scale                  # D x N x 3
-    g = jax.vmap(_fa_branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
-    if "mlp" in params:
-        g = _fa_mlp_apply(params["mlp"], g)
-    f = cfg.f
-    F_d = (g @ params["to_F"]["w"] + params["to_F"]["b"]).reshape(-1, f, 3)
-    F_d = jnp.einsum("dfk,dik->dfi", F_d, frames) * scale                   # rotate back: W(g) @ E_d.T
-    inv_d = (g @ params["to_inv"]["w"] + params["to_inv"]["b"]).reshape(-1, f, 3)
-    return F_d, inv_d, g @ params["score"]["w"][:, 0] + params["score"]["b"][0]
+    return fa_readout(params, *fa_pool(params, pts_Nx3, cfg)[:3], cfg)
 
 
 def fa_encoder_apply(params, pts_Nx3, cfg):
@@ -327,9 +354,7 @@ def fa_encoder_apply(params, pts_Nx3, cfg):
     output cannot single out one of the poses such a part cannot tell apart
     (``model.fa_branches="hypotheses"`` keeps the branches apart instead).
     """
-    F_d, inv_d, score_d = fa_encoder_branches(params, pts_Nx3, cfg)
-    pi = jax.nn.softmax(score_d)
-    return jnp.einsum("d,dfi->fi", pi, F_d), jnp.einsum("d,dfi->fi", pi, inv_d)
+    return fa_combine(*fa_encoder_branches(params, pts_Nx3, cfg))
 
 
 _ENCODERS = {"vn": (vn_encoder_init, vn_encoder_apply), "dgcnn": (dgcnn_encoder_init, dgcnn_encoder_apply),

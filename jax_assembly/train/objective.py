@@ -27,6 +27,7 @@ GENERATOR_TERMS = {
     "embed": ("embed", lambda c: losses.embedding_loss(c["H"], c["F_whole"], c["mask"], c["R_embed"])),
     "adv": ("adv", lambda c: losses.generator_adversarial_loss(c["score_fake"]())),
     "branch": ("branch", lambda c: losses.branch_loss(c["branch_logits"], c["winner"], c["mask"])),
+    "contact": ("contact", lambda c: losses.contact_loss(c["contact_logits"], c["contact_labels"](), c["mask"])),
 }
 
 
@@ -61,7 +62,8 @@ def generator_loss(params, batch, key, config: Config):
     n = pts.shape[2]
     k_te, k_adv = jax.random.split(key)
     k_sym = jax.random.fold_in(key, 2)
-    on = {"recon": mcfg.recon, "embed": mcfg.te, "adv": mcfg.adv, "branch": mcfg.fa_branches == "hypotheses"}
+    on = {"recon": mcfg.recon, "embed": mcfg.te, "adv": mcfg.adv, "branch": mcfg.fa_branches == "hypotheses",
+          "contact": mcfg.contact_head}
     weights = {name: getattr(w, field) for name, (field, _) in GENERATOR_TERMS.items() if on.get(name, True)}
     weights = {name: v for name, v in weights.items() if v}
     whole = None
@@ -92,6 +94,8 @@ def generator_loss(params, batch, key, config: Config):
         "pred_pts": pred_pts, "gt_pts": gt_pts, "H": out["H"], "F_whole": out.get("F_whole"),
         "R_embed": R if mcfg.te_frame == "assembled" else None,
         "branch_logits": out.get("branch_logits"), "winner": winner,
+        "contact_logits": out.get("contact_logits"),
+        "contact_labels": lambda: losses.contact_labels(gt_pts, mask, w.contact_radius),
         "recon": lambda: decode(params, out["inv"], mcfg),
         "score_fake": lambda: discriminate(params["disc"], aux["fake"], aux["valid"], mcfg),
     }
