@@ -44,12 +44,18 @@ class ModelConfig:
     fa_branches: str = "average"     # fa encoder: "average" the four sign-flip branches (frame averaging) |
                                      # "hypotheses": pose each branch, keep the best-scored (loss.branch trains
                                      # the score); a part its flips map onto itself still gets a pose
+    refine_iters: int = 0            # needs contact_head: at inference, this many rounds of trimmed ICP between the
+                                     # parts' predicted contact points (jax_assembly.model.refine); 0 = off
+    refine_fraction: float = 0.15    # refinement: the fraction of a part's points (top contact logits) it aligns
     part_context: int = 0            # fa encoder: >0 lets the parts see each other: invariant attention across the
                                      # parts of an object (this many channels) scales and shifts every part's
                                      # pooled branch features (jax_assembly.model.context); 0 = parts posed alone
     part_context_heads: int = 4      # attention heads of model.part_context
     contact_head: bool = False       # fa encoder: per-point logits of "touches another part" (invariant), trained
                                      # by loss.contact on labels read off the ground-truth assembly
+    contact_pool: bool = False       # fa encoder (needs contact_head): each branch also pools the point features
+                                     # and frame coordinates weighted by softmax(contact logits), so the pose
+                                     # reads where the fracture surface lies
     encoder_chunk: int = 0           # >0: encode parts this many at a time, rematerialised (less memory)
     corr: bool = True                # part correlation H_i (False: the "w/o Corr" ablation)
     corr_residual: bool = False      # H_i = F_i + correlation (keeps the part's own features)

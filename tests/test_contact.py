@@ -105,3 +105,27 @@ def test_the_objective_trains_the_head():
 def test_refuses_encoders_without_point_features():
     with pytest.raises(ValueError, match="contact_head"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, encoder="vn"))
+
+
+def test_contact_pooling_keeps_the_equivariance_and_reads_the_contact_logits():
+    """``model.contact_pool``: every branch also pools by softmax(contact logits). A part's
+    pose follows a uniformly random rotation of it (the other part's does not move), and
+    changing the contact head's weights changes the poses (the pooling reads them)."""
+    cfg = dataclasses.replace(CFG, contact_pool=True)
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    assert params["gen"]["encoder"]["to_F"]["w"].shape[0] == 2 * 16 + 1 + 16 + 3
+    fwd = jax.jit(lambda p, pts: forward(p, pts, jnp.ones((1, 2), bool), cfg))
+    pts = jax.random.normal(jax.random.PRNGKey(4), (1, 2, N, 3)) * jnp.array([0.2, 0.12, 0.06])
+    out = fwd(params, pts)
+    tol = float32_atol(1.0, depth=12, width=N)
+    for s in range(2):
+        Q = g.random_rotation(jax.random.PRNGKey(20 + s))
+        out_q = fwd(params, pts.at[0, 0].set(pts[0, 0] @ Q.T))
+        chex.assert_trees_all_close(out_q["rot"][0, 0], out["rot"][0, 0] @ Q.T, atol=tol, rtol=0)
+        chex.assert_trees_all_close(out_q["rot"][0, 1], out["rot"][0, 1], atol=tol, rtol=0)
+    other = jax.tree_util.tree_map(lambda x: x, params)
+    w = other["gen"]["encoder"]["contact"]["w"]
+    other["gen"]["encoder"]["contact"]["w"] = 5.0 * jax.random.normal(jax.random.PRNGKey(8), w.shape)
+    assert float(jnp.max(jnp.abs(fwd(other, pts)["rot"] - out["rot"]))) > 1e-2
+    with pytest.raises(ValueError, match="contact_pool"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(cfg, contact_head=False))

@@ -13,6 +13,7 @@ from .context import context_apply, context_init, film_apply, film_init
 from .correlation import correlate, g_proj_init, mean_of_other_parts
 from .encoder import encoder_apply, encoder_init, fa_combine, fa_encoder_branches, fa_pool, fa_readout
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
+from .refine import refine_poses
 
 __all__ = ["model_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
            "discriminate", "count_params", "validate_inputs"]
@@ -60,6 +61,15 @@ def init_params(key, config):
     if cfg.contact_head and (cfg.encoder != "fa" or cfg.fa_branches != "average"):
         raise ValueError("model.contact_head reads the point features of the frame-averaged encoder: it needs "
                          f"encoder='fa' and fa_branches='average' (got {cfg.encoder!r}, {cfg.fa_branches!r})")
+    if cfg.contact_pool and not cfg.contact_head:
+        raise ValueError("model.contact_pool pools by the contact logits of model.contact_head: set "
+                         "model.contact_head=True (and a loss.contact weight that trains it)")
+    if cfg.refine_iters and not cfg.contact_head:
+        raise ValueError("model.refine_iters aligns the parts' predicted contact points: it needs "
+                         "model.contact_head=True (a model trained with loss.contact)")
+    if cfg.refine_iters < 0 or not 0 < cfg.refine_fraction <= 1:
+        raise ValueError(f"model.refine_iters must be >= 0 and model.refine_fraction in (0, 1]; got "
+                         f"{cfg.refine_iters}, {cfg.refine_fraction}")
     if cfg.part_context:
         clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"),
                                        ("fa_branches != 'average'", cfg.fa_branches != "average"),
@@ -71,7 +81,7 @@ def init_params(key, config):
     f = cfg.f
     gen = {"encoder": encoder_init(ks[0], cfg), "head": pose_head_init(ks[2], cfg)}
     if cfg.part_context:
-        g = cfg.fa_mlp[-1] if cfg.fa_mlp else 2 * cfg.fa_width + 1
+        g = cfg.fa_mlp[-1] if cfg.fa_mlp else 2 * cfg.fa_width + 1 + (cfg.fa_width + 3 if cfg.contact_pool else 0)
         gen["context"] = {"attn": context_init(ks[5], g, cfg.part_context, cfg.part_context_heads),
                           "film": film_init(ks[6], cfg.part_context, g)}
     if cfg.corr:
@@ -153,7 +163,7 @@ def translation_context(inv_BxPxfx3, mask_BxP):
     return jnp.concatenate([s, mean_of_other_parts(s, mask_BxP)], axis=-1)
 
 
-def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
+def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=True):
     """Full forward pass. Returns a dict with
 
     ``rot`` ``[B, P, 3, 3]`` and ``trans`` ``[B, P, 3]`` (the pose of the raw input
@@ -164,6 +174,10 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     ``whole_BxNx3`` (optional, same ``N``): whole shapes encoded in the same
     encoder call as the parts (one compiled encoder instead of two); their
     equivariant features are returned as ``F_whole`` ``[B, f, 3]``.
+
+    With ``model.refine_iters`` (and ``refine``, which training turns off) the poses are then
+    refined by aligning the parts' predicted contact points (:mod:`jax_assembly.model.refine`);
+    the network's own poses are also returned as ``rot_net`` / ``trans_net``.
     """
     cfg = model_config(config)
     validate_inputs(parts_BxPxNx3, mask_BxP)
@@ -197,6 +211,10 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None):
     # the heads pose the centred part: R (x - c) + t_c = R x + (t_c - R c)
     trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid)
     R, trans = _mask_poses(R, trans, mask)
+    if cfg.refine_iters and refine:
+        extra.update(rot_net=R, trans_net=trans)
+        R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
+                                cfg.refine_fraction)
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
 
 

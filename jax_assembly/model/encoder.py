@@ -12,6 +12,7 @@ Batch over parts with ``jax.vmap``.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -255,7 +256,7 @@ def _frames(cfg, pts_Nx3):
 def fa_encoder_init(key, cfg):
     c, w, f = cfg.fa_channels, cfg.fa_width, cfg.f
     ks = jax.random.split(key, 7)
-    g = 2 * w + 1  # max- and mean-pooled features and the log scale
+    g = 2 * w + 1 + (w + 3 if cfg.contact_pool else 0)  # max-, mean-(, contact-)pooled features, log scale
     params = {
         "edge1": _fa_edge_init(ks[0], 3, c),
         "edge2": _fa_edge_init(ks[1], c, c),
@@ -271,7 +272,7 @@ def fa_encoder_init(key, cfg):
         "to_inv": _dense_init(ks[4], g, f * 3),
         "score": _dense_init(ks[5], g, 1),
     })
-    if cfg.contact_head:
+    if cfg.contact_head or cfg.contact_pool:
         params["contact"] = _dense_init(jax.random.fold_in(ks[6], 1), w, 1)
     return params
 
@@ -288,16 +289,22 @@ def _fa_mlp_apply(layers, g):
     return g
 
 
-def _fa_branch(params, X_Nx3, idx_Nxk, log_scale):
+def _fa_branch(params, X_Nx3, idx_Nxk, log_scale, contact_pool=False):
     """The point network on one branch's frame coordinates -> pooled feature ``[2 w + 1]``."""
     h1 = _fa_edge_apply(params["edge1"], X_Nx3, idx_Nxk)
     h2 = _fa_edge_apply(params["edge2"], h1, idx_Nxk)
     p = params["point"]
     h = jax.nn.leaky_relu(_layer_norm(_dense(jnp.concatenate([X_Nx3, h1, h2], -1), p["w"]), p), 0.2)
     pooled = jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), log_scale[None]])
-    if "contact" in params:
-        return pooled, _dense(h, params["contact"]["w"])[:, 0] + params["contact"]["b"][0]
-    return pooled, None
+    if "contact" not in params:
+        return pooled, None
+    logit = _dense(h, params["contact"]["w"])[:, 0] + params["contact"]["b"][0]
+    if contact_pool:
+        # model.contact_pool: the contact-weighted means of the point features and of the frame
+        # coordinates (where the fracture surface lies, in this branch's frame)
+        w = jax.nn.softmax(logit)
+        pooled = jnp.concatenate([pooled, w @ h, w @ X_Nx3])
+    return pooled, logit
 
 
 def fa_pool(params, pts_Nx3, cfg):
@@ -309,7 +316,8 @@ def fa_pool(params, pts_Nx3, cfg):
     frames, scale = _frames(cfg, pts_Nx3)
     idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)
     X = jnp.einsum("ni,dij->dnj", pts_Nx3, frames) / scale                  # D x N x 3
-    g, contact = jax.vmap(_fa_branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
+    branch = functools.partial(_fa_branch, contact_pool=cfg.contact_pool)
+    g, contact = jax.vmap(branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
     if "mlp" in params:
         g = _fa_mlp_apply(params["mlp"], g)
     return g, frames, scale, (None if contact is None else jnp.mean(contact, axis=0))

@@ -71,7 +71,7 @@ def generator_loss(params, batch, key, config: Config):
         # the GT-assembled whole shape, subsampled to the part point count
         idx, _ = subsample_valid(k_te, mask, n, n)
         whole = take_points(gt_pts, idx)
-    out = forward(params, pts, mask, mcfg, whole_BxNx3=whole)
+    out = forward(params, pts, mask, mcfg, whole_BxNx3=whole, refine=False)  # training poses the network's own
     R, t, winner = out["rot"], out["trans"], None
     if "rot_hyp" in out:
         # winner takes all: the pose terms see each part's hypothesis closest to the ground truth

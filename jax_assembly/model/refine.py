@@ -1,0 +1,97 @@
+"""Let geometry finish: refine the predicted poses by aligning the parts' predicted fracture
+surfaces with each other (ICP with soft matches on the contact points, no learning).
+
+Every valid part's contact set is its ``K`` points with the highest contact logits
+(``model.contact_head``), each weighted by its contact probability ``sigmoid(logit)``. The
+anchor (the largest part, as the anchored metrics choose it) stays where the network put it;
+every other part, in ``iters`` rounds of simultaneous updates,
+
+1. poses its contact points with its current pose,
+2. matches each to a soft nearest contact point of the *other* valid parts (current poses): the
+   mean of their points weighted by ``p_m exp(-d^2 / (2 SIGMA^2))``,
+3. weighs each match by its own contact probability and by ``exp(-e^2 / (2 TAU^2))`` of the
+   match distance ``e`` (a robust kernel instead of a hard trimming: points with no partner,
+   such as a patch's rim, count little),
+4. moves by the rigid motion that best aligns the weighted matches (weighted Kabsch,
+   :func:`rigid_fit`).
+
+Everything happens in the assembled frame on posed points, so a rotation or shift of any input
+part changes nothing (the network's poses absorb it): the refinement keeps the equivariance,
+and, matches being soft, it is a continuous function of its inputs except where a point enters
+or leaves a top-``K`` contact set (``fraction=1`` uses every point). The order of the parts does
+not matter either (simultaneous updates; the anchor is the largest part, whatever its slot).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import geometry as g
+
+__all__ = ["rigid_fit", "largest_part", "SIGMA", "TAU", "refine_poses"]
+
+
+def largest_part(points_BxPxNx3, mask_BxP):
+    """Index ``[B]`` of every object's largest valid part (largest RMS radius about its centroid,
+    independent of its pose): the anchor of the anchored metrics
+    (:func:`jax_assembly.metrics.anchor_index` chooses it the same way)."""
+    c = jnp.mean(points_BxPxNx3, axis=-2, keepdims=True)
+    r2 = jnp.mean(jnp.sum((points_BxPxNx3 - c) ** 2, axis=-1), axis=-1)
+    return jnp.argmax(jnp.where(mask_BxP, r2, -1.0), axis=-1)
+
+
+def rigid_fit(src_xNx3, dst_xNx3, w_xN):
+    """``(R, t)`` minimising ``sum_n w_n |R s_n + t - d_n|^2`` (weighted Kabsch, proper
+    rotations only). Weights need not be normalised; all-zero weights give the identity."""
+    wsum = jnp.sum(w_xN, axis=-1, keepdims=True)
+    wn = w_xN / jnp.maximum(wsum, 1e-12)
+    cs = jnp.einsum("...n,...nd->...d", wn, src_xNx3)
+    cd = jnp.einsum("...n,...nd->...d", wn, dst_xNx3)
+    M = jnp.einsum("...n,...ni,...nj->...ij", wn, dst_xNx3 - cd[..., None, :], src_xNx3 - cs[..., None, :])
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=M.dtype), M.shape)
+    ok = wsum[..., None] > 0
+    # a tiny multiple of the identity keeps the SVD defined for degenerate matches
+    R = jnp.where(ok, g.nearest_rotation(M + 1e-9 * eye), eye)
+    t = jnp.where(ok[..., 0], cd - jnp.einsum("...ij,...j->...i", R, cs), 0.0)
+    return R, t
+
+
+SIGMA = 0.02
+"""Soft-match scale (objects have unit size; 512 points per part lie ~0.04 apart)."""
+TAU = 0.05
+"""Robust-kernel scale of the match distances."""
+
+
+def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPxN, iters: int,
+                 fraction: float = 0.15):
+    """The poses after ``iters`` rounds of ICP between the parts' contact sets (see the module
+    docstring); ``fraction`` of every part's points form its contact set. Returns
+    ``(rot, trans)``; padded parts and the anchor keep theirs."""
+    mask = mask_BxP.astype(bool)
+    B, P, N, _ = points_BxPxNx3.shape
+    k = max(4, min(N, int(round(fraction * N))))
+    top, idx = jax.lax.top_k(logits_BxPxN, k)                                        # B x P x k
+    src = jnp.take_along_axis(points_BxPxNx3, idx[..., None], axis=-2)              # B x P x k x 3 (input frame)
+    prob = jax.nn.sigmoid(top) * mask[..., None]
+    anchor = largest_part(points_BxPxNx3, mask)
+    moves = mask & (jnp.arange(P)[None] != anchor[:, None])                          # B x P
+    other = mask[:, None, :] & ~jnp.eye(P, dtype=bool)[None]                         # B x P(i) x P(j)
+    log_b = jnp.where(jnp.repeat(other, k, axis=-1), jnp.log(jnp.maximum(prob.reshape(B, 1, P * k), 1e-12)),
+                      -jnp.inf)                                                      # B x P x P*k
+
+    def step(_, pose):
+        R, t = pose
+        posed = jnp.einsum("bpij,bpkj->bpki", R, src) + t[:, :, None]                # B x P x k x 3
+        flat = jnp.broadcast_to(posed.reshape(B, 1, P * k, 3), (B, P, P * k, 3))
+        d2 = g.pairwise_sq_dists(posed, flat)                                        # B x P x k x P*k
+        a = jax.nn.softmax(log_b[:, :, None, :] - d2 / (2 * SIGMA ** 2), axis=-1)
+        dst = jnp.einsum("bpkm,bpmd->bpkd", a, flat)
+        e2 = jnp.sum((dst - posed) ** 2, axis=-1)
+        w = prob * jnp.exp(-e2 / (2 * TAU ** 2)) * jnp.any(other, axis=-1)[..., None]
+        dR, dt = rigid_fit(posed, dst, w)
+        R_new = jnp.einsum("bpij,bpjk->bpik", dR, R)
+        t_new = jnp.einsum("bpij,bpj->bpi", dR, t) + dt
+        go = moves[..., None]
+        return jnp.where(go[..., None], R_new, R), jnp.where(go, t_new, t)
+
+    return jax.lax.fori_loop(0, iters, step, (rot_BxPx3x3, trans_BxPx3))

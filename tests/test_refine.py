@@ -1,0 +1,158 @@
+"""The contact refinement (``model.refine_iters``): weighted Kabsch against scipy, trimmed ICP
+that brings perturbed parts of a known object back, and the assembly contract kept."""
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import bar_samples
+from scipy.spatial.transform import Rotation
+
+import jax_assembly as ja
+from jax_assembly import geometry as g
+from jax_assembly import losses, metrics
+from jax_assembly.config import ModelConfig
+from jax_assembly.model import forward
+from jax_assembly.model.refine import largest_part, refine_poses, rigid_fit
+
+
+def test_rigid_fit_recovers_a_random_motion_and_matches_scipy():
+    rng = np.random.default_rng(0)
+    for s in range(4):
+        src = rng.normal(size=(30, 3))
+        Q = Rotation.random(random_state=rng).as_matrix()
+        t = rng.normal(size=3)
+        dst = src @ Q.T + t
+        w = rng.uniform(0.2, 1.0, 30)
+        R, tt = rigid_fit(jnp.asarray(src, jnp.float32), jnp.asarray(dst, jnp.float32), jnp.asarray(w, jnp.float32))
+        np.testing.assert_allclose(np.asarray(R), Q, atol=2e-5)
+        np.testing.assert_allclose(np.asarray(tt), t, atol=5e-5)
+        # noisy matches with outliers weighted zero: scipy's weighted fit of the centred points
+        noisy = dst + 0.05 * rng.normal(size=dst.shape)
+        noisy[:5] += 3.0
+        w[:5] = 0.0
+        R, tt = rigid_fit(jnp.asarray(src, jnp.float32), jnp.asarray(noisy, jnp.float32), jnp.asarray(w, jnp.float32))
+        cs, cd = np.average(src, axis=0, weights=w), np.average(noisy, axis=0, weights=w)
+        ref, _ = Rotation.align_vectors(noisy[5:] - cd, src[5:] - cs, weights=w[5:])
+        np.testing.assert_allclose(np.asarray(R), ref.as_matrix(), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(tt), cd - ref.as_matrix() @ cs, atol=1e-4)
+    # no weight at all: the identity
+    R, tt = rigid_fit(jnp.ones((5, 3)), jnp.zeros((5, 3)), jnp.zeros(5))
+    chex.assert_trees_all_equal(R, jnp.eye(3))
+    chex.assert_trees_all_equal(tt, jnp.zeros(3))
+
+
+def test_largest_part_is_the_metrics_anchor():
+    b = bar_samples(6, P=4, N=32, seed=3)
+    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
+    chex.assert_trees_all_equal(largest_part(pts, mask), metrics.anchor_index(pts, mask))
+
+
+def _perturbed(b, deg, seed):
+    """The ground-truth poses with every part but the anchor turned by ``deg`` about a uniformly
+    random axis through its assembled centroid and shifted by 0.02."""
+    rng = np.random.default_rng(seed)
+    R, t = b["rot"].copy(), b["trans"].copy()
+    anchor = np.asarray(metrics.anchor_index(jnp.asarray(b["points"]), jnp.asarray(b["mask"])))
+    for i in range(len(R)):
+        for p in range(R.shape[1]):
+            if p == anchor[i] or not b["mask"][i, p]:
+                continue
+            axis = rng.normal(size=3)
+            dR = Rotation.from_rotvec(np.deg2rad(deg) * axis / np.linalg.norm(axis)).as_matrix()
+            R[i, p] = dR @ R[i, p]
+            t[i, p] = t[i, p] + 0.02 * rng.normal(size=3) / np.sqrt(3)
+    return jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)
+
+
+def _wavy_halves(n_obj, N, seed):
+    """Boxes of 0.6 x 0.6 x 0.5 cut in two by the wavy surface z = 0.06 sin(7x) cos(6y + phase),
+    sampled on their surfaces (N points per half, a third of them on the cut): the loader's
+    batch format (each half centred and turned uniformly at random)."""
+    rng = np.random.default_rng(seed)
+    pts = np.zeros((n_obj, 2, N, 3), np.float32)
+    rot = np.zeros((n_obj, 2, 3, 3), np.float32)
+    trans = np.zeros((n_obj, 2, 3), np.float32)
+    for i in range(n_obj):
+        ph = rng.uniform(0, 2 * np.pi)
+        cut = lambda x, y: 0.06 * np.sin(7 * x) * np.cos(6 * y + ph)
+        for half, sign in enumerate((1.0, -1.0)):
+            m = N // 3
+            xy = rng.uniform(-0.3, 0.3, (m, 2))
+            on_cut = np.c_[xy, cut(xy[:, 0], xy[:, 1])]
+            rest = []
+            while len(rest) < N - m:  # the rest of the half's surface: its outer box faces
+                q = rng.uniform([-0.3, -0.3, -0.25], [0.3, 0.3, 0.25], 3)
+                face = rng.integers(3)
+                q[face] = rng.choice([-1.0, 1.0]) * (0.3 if face < 2 else 0.25)
+                if sign * (q[2] - cut(q[0], q[1])) > 0:
+                    rest.append(q)
+            y = np.concatenate([on_cut, np.array(rest)])
+            c = y.mean(0)
+            Q = Rotation.random(random_state=rng).as_matrix()
+            pts[i, half] = (y - c) @ Q.T
+            rot[i, half], trans[i, half] = Q.T, c
+    return {"points": pts, "mask": np.ones((n_obj, 2), bool), "rot": rot, "trans": trans}
+
+
+def test_icp_on_the_true_contact_points_puts_perturbed_parts_back():
+    """Two halves of a box cut by a wavy surface; the true contact points as logits; the
+    non-anchor half turned by 20 degrees about a uniformly random axis: the refinement brings it
+    back (rotation error down by more than half), and the anchor does not move."""
+    b = _wavy_halves(8, N=240, seed=1)
+    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
+    Rg, tg = jnp.asarray(b["rot"]), jnp.asarray(b["trans"])
+    labels = losses.contact_labels(g.apply_pose(Rg, tg, pts), mask, 0.04)
+    logits = jnp.where(labels, 4.0, -4.0) + 0.01 * jax.random.normal(jax.random.PRNGKey(0), labels.shape)
+    Rp, tp = _perturbed(b, 20.0, seed=2)
+    Rr, tr = jax.jit(refine_poses, static_argnames=("iters", "fraction"))(
+        pts, mask, Rp, tp, logits, iters=15, fraction=0.3)
+    anchor = np.asarray(metrics.anchor_index(pts, mask))
+    moved = np.asarray(mask).copy()
+    moved[np.arange(len(anchor)), anchor] = False
+    err0 = np.asarray(g.geodesic_distance(Rp, Rg))[moved]
+    err1 = np.asarray(g.geodesic_distance(Rr, Rg))[moved]
+    assert np.median(err0) == pytest.approx(np.deg2rad(20.0), abs=1e-3)
+    assert np.median(err1) < 0.5 * np.median(err0), (np.median(err0), np.median(err1))
+    fixed = ~moved
+    chex.assert_trees_all_equal(np.asarray(Rr)[fixed], np.asarray(Rp)[fixed])
+    chex.assert_trees_all_equal(np.asarray(tr)[fixed], np.asarray(tp)[fixed])
+
+
+CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
+                  head_trans="vector", vn_head_channels=(8, 4), head_hidden=16, recon=False, adv=False, te=False,
+                  contact_head=True, refine_iters=4, refine_fraction=1.0)
+
+
+def test_refined_assembly_keeps_the_contract():
+    """Every part moved by its own uniformly random rotation and shift: the refined assembly is
+    unchanged; the parts' order does not matter; training sees the network's own poses."""
+    params = ja.init_params(jax.random.PRNGKey(0), CFG)
+    fwd = jax.jit(lambda pts, m: forward(params, pts, m, CFG))
+    b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
+    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
+    out = fwd(pts, mask)
+    assert float(jnp.max(jnp.abs(out["rot"] - out["rot_net"]))) > 1e-4        # the refinement moved something
+    moved = pts
+    for i in range(2):
+        for p in range(3):
+            Q = g.random_rotation(jax.random.PRNGKey(10 * i + p))
+            c = moved[i, p].mean(0)
+            moved = moved.at[i, p].set((moved[i, p] - c) @ Q.T + c + 0.3 * jax.random.normal(jax.random.PRNGKey(50 + 3 * i + p), (3,)))
+    out_m = fwd(moved, mask)
+    posed = lambda o, x: jnp.einsum("bpij,bpnj->bpni", o["rot"], x) + o["trans"][:, :, None]
+    chex.assert_trees_all_close(posed(out_m, moved), posed(out, pts), atol=2e-3, rtol=0)
+    perm = jnp.array([1, 2, 0])
+    out_p = fwd(pts[:, perm], mask[:, perm])
+    chex.assert_trees_all_close(posed(out_p, pts[:, perm]), posed(out, pts)[:, perm], atol=2e-3, rtol=0)
+    raw = forward(params, pts, mask, CFG, refine=False)
+    chex.assert_trees_all_close(raw["rot"], out["rot_net"], atol=1e-5, rtol=0)
+
+
+def test_refinement_needs_the_contact_head():
+    with pytest.raises(ValueError, match="refine_iters"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, contact_head=False))
+    with pytest.raises(ValueError, match="refine"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_fraction=0.0))
