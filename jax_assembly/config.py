@@ -53,6 +53,8 @@ class ModelConfig:
     part_context_heads: int = 4      # attention heads of model.part_context
     contact_head: bool = False       # fa encoder: per-point logits of "touches another part" (invariant), trained
                                      # by loss.contact on labels read off the ground-truth assembly
+    contact_mlp: int = 0             # contact head: 0 = a linear map of each point's feature; >0 = an MLP of this
+                                     # width on the point's feature next to the part's pooled feature
     contact_pool: bool = False       # fa encoder (needs contact_head): each branch also pools the point features
                                      # and frame coordinates weighted by softmax(contact logits), so the pose
                                      # reads where the fracture surface lies

@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
 """The probe tables of docs/research/together.md (scripts/together.sh): for each probe, every
 run's evaluation on its training objects with fresh points and rotations, its training steps,
-minutes and milliseconds per step (wall time; the runs shared the 2 cores in pairs).
+minutes and milliseconds per step (wall time; the runs shared the 2 cores in pairs) and, for
+models with a contact head, the share of their top-15 % contact points that are true ones
+(scripts/contact_quality.py; a random choice scores the share of contact points, ~15 %).
 
     python scripts/together_table.py
 """
@@ -19,7 +21,8 @@ LABELS = {  # run name -> what changed against the recipe (scripts/together.sh P
     "recipe": "the recipe (parts posed alone)",
     "context64": "parts see each other: cross-part attention, 64 channels (`model.part_context=64`)",
     "contact": "fracture-surface labels as an auxiliary loss (`model.contact_head=True`, `loss.contact=1`)",
-    "contact_pool": "... and the pose reads them: contact-weighted pooling (`model.contact_pool=True`)",
+    "contact_pool": "contact labels, and the pose reads them: contact-weighted pooling (`model.contact_pool=True`)",
+    "contact_mlp64": "contact labels, the contact head an MLP on point and part features (`model.contact_mlp=64`)",
     "context64_contact_pool": "the context and the contact pooling together",
 }
 ORDER = list(LABELS)
@@ -27,20 +30,33 @@ PROBES = (("probe14", "probe14 (mating, 14 objects, 112 samples)"),
           ("probe_fracture", "fracture probe (2 objects, 24 pieces, up to 5 per sample)"))
 
 
+def _label(name):
+    base, _, rounds = name.partition("_refine")
+    text = LABELS.get(base, base)
+    if rounds:
+        text += f"; at inference, {rounds} rounds of contact refinement (`bin/eval --set model.refine_iters={rounds}`)"
+    return base, text
+
+
 def rows(prefix):
-    names = [os.path.basename(p)[len(prefix) + 1:-len(".json")] for p in glob.glob(os.path.join(HERE, f"{prefix}_*.json"))]
-    for name in sorted(names, key=lambda n: (ORDER.index(n) if n in ORDER else len(ORDER), n)):
+    names = [os.path.basename(p)[len(prefix) + 1:-len(".json")] for p in glob.glob(os.path.join(HERE, f"{prefix}_*.json"))
+             if "." not in os.path.basename(p)[:-len(".json")]]
+    order = lambda n: (ORDER.index(_label(n)[0]) if _label(n)[0] in ORDER else len(ORDER), n)
+    for name in sorted(names, key=order):
         t = json.load(open(os.path.join(HERE, f"{prefix}_{name}.json")))["table"]["overall"]
-        steps, mins = train_record(f"{prefix}_{name}", HERE)
-        ms = f"{mins * 60000 / steps:.0f}" if steps else ""
-        yield f"| {LABELS.get(name, name)} | {steps} | {mins:.0f} | {ms} | " + " | ".join(f"{t[c]:.2f}" for c in COLS) + " |"
+        base, label = _label(name)
+        steps, mins = train_record(f"{prefix}_{base}", HERE)
+        quality = os.path.join(HERE, f"{prefix}_{base}.contact_quality.json")
+        prec = f"{100 * json.load(open(quality))['precision_at_k']:.1f}" if os.path.exists(quality) else ""
+        timing = f"{steps} | {mins:.0f} | {mins * 60000 / steps:.0f}" if steps else " | | "
+        yield f"| {label} | {timing} | " + " | ".join(f"{t[c]:.2f}" for c in COLS) + f" | {prec} |"
 
 
 def main():
     for prefix, title in PROBES:
         print(f"**{title}**\n")
-        print("| run | steps | train min | ms / step | " + " | ".join(COLS) + " |")
-        print("|---" * (len(COLS) + 4) + "|")
+        print("| run | steps | train min | ms / step | " + " | ".join(COLS) + " | contact precision % |")
+        print("|---" * (len(COLS) + 5) + "|")
         for line in rows(prefix):
             print(line)
         print()

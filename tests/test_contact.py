@@ -55,10 +55,11 @@ def test_loss_by_hand():
     assert float(losses.contact_loss(jnp.array([[[-20.0, 20.0], [0.0, 0.0]]]), labels, mask)) > 19.0
 
 
-@pytest.fixture(scope="module")
-def head():
-    params = ja.init_params(jax.random.PRNGKey(0), CFG)
-    return params, jax.jit(lambda pts, m: forward(params, pts, m, CFG)["contact_logits"])
+@pytest.fixture(scope="module", params=[0, 12], ids=["linear", "mlp"])
+def head(request):
+    cfg = dataclasses.replace(CFG, contact_mlp=request.param)
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    return params, jax.jit(lambda pts, m: forward(params, pts, m, cfg)["contact_logits"])
 
 
 def test_contact_logits_are_invariant_to_the_part_pose(head):
@@ -105,6 +106,8 @@ def test_the_objective_trains_the_head():
 def test_refuses_encoders_without_point_features():
     with pytest.raises(ValueError, match="contact_head"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, encoder="vn"))
+    with pytest.raises(ValueError, match="contact_mlp"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, contact_head=False, contact_mlp=8))
 
 
 def test_contact_pooling_keeps_the_equivariance_and_reads_the_contact_logits():

@@ -26,6 +26,7 @@ RUNS = [
     ("probe_table", "probe_table.py", ["docs/results/probe/probe300"]),
     ("probe_table_translation", "probe_table.py", ["docs/results/probe/translation"]),
     ("probe14_table", "probe14_table.py", []),
+    ("together_table", "together_table.py", []),
     ("recipe_table", "recipe_table.py", []),
     ("plot_wallclock", "plot_wallclock.py",
      ["{tmp}/curves.png", "shipped=docs/results/shipped/mating/mating_24k.metrics.jsonl"]),
@@ -115,6 +116,14 @@ def test_tables_from_the_committed_results(runs, name, rows):
     assert r["code"] == 0, r["stdout"][-2000:]
     lines = [line for line in r["stdout"].splitlines() if line.startswith("| ") and not line.startswith("|---")]
     assert len(lines) == rows + 1  # the header and one row per run
+
+
+def test_together_table_has_both_probes(runs):
+    r = runs[0]["together_table"]
+    assert r["code"] == 0, r["stdout"][-2000:]
+    assert "**probe14" in r["stdout"] and "**fracture probe" in r["stdout"]
+    recipe_rows = [line for line in r["stdout"].splitlines() if line.startswith("| the recipe")]
+    assert len(recipe_rows) == 2, r["stdout"]  # one baseline row per probe
 
 
 def test_plot_and_ab(runs):

@@ -61,6 +61,8 @@ def init_params(key, config):
     if cfg.contact_head and (cfg.encoder != "fa" or cfg.fa_branches != "average"):
         raise ValueError("model.contact_head reads the point features of the frame-averaged encoder: it needs "
                          f"encoder='fa' and fa_branches='average' (got {cfg.encoder!r}, {cfg.fa_branches!r})")
+    if cfg.contact_mlp and not cfg.contact_head:
+        raise ValueError("model.contact_mlp is the width of the contact head's MLP: set model.contact_head=True")
     if cfg.contact_pool and not cfg.contact_head:
         raise ValueError("model.contact_pool pools by the contact logits of model.contact_head: set "
                          "model.contact_head=True (and a loss.contact weight that trains it)")

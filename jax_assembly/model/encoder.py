@@ -272,7 +272,11 @@ def fa_encoder_init(key, cfg):
         "to_inv": _dense_init(ks[4], g, f * 3),
         "score": _dense_init(ks[5], g, 1),
     })
-    if cfg.contact_head or cfg.contact_pool:
+    if cfg.contact_mlp:
+        kc1, kc2 = jax.random.split(jax.random.fold_in(ks[6], 1))
+        params["contact"] = dict(_dense_init(kc2, cfg.contact_mlp, 1), ln=_layer_norm_init(cfg.contact_mlp),
+                                 hidden=_dense_init(kc1, w + 2 * w + 1, cfg.contact_mlp))
+    elif cfg.contact_head or cfg.contact_pool:
         params["contact"] = _dense_init(jax.random.fold_in(ks[6], 1), w, 1)
     return params
 
@@ -298,7 +302,14 @@ def _fa_branch(params, X_Nx3, idx_Nxk, log_scale, contact_pool=False):
     pooled = jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), log_scale[None]])
     if "contact" not in params:
         return pooled, None
-    logit = _dense(h, params["contact"]["w"])[:, 0] + params["contact"]["b"][0]
+    if "hidden" in params["contact"]:
+        # model.contact_mlp: every point's feature next to the part's pooled one, then an MLP
+        c = params["contact"]
+        z = _dense(h, c["hidden"]["w"][:h.shape[-1]]) + pooled @ c["hidden"]["w"][h.shape[-1]:] + c["hidden"]["b"]
+        z = jax.nn.leaky_relu(_layer_norm(z, c["ln"]), 0.2)
+        logit = z @ c["w"][:, 0] + c["b"][0]
+    else:
+        logit = _dense(h, params["contact"]["w"])[:, 0] + params["contact"]["b"][0]
     if contact_pool:
         # model.contact_pool: the contact-weighted means of the point features and of the frame
         # coordinates (where the fracture surface lies, in this branch's frame)
