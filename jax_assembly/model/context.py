@@ -24,6 +24,9 @@ import math
 import jax
 import jax.numpy as jnp
 
+from .encoder import _layer_norm as _ln
+from .encoder import _layer_norm_init as _ln_init
+
 __all__ = ["context_init", "context_apply", "film_init", "film_apply"]
 
 
@@ -34,16 +37,6 @@ def _dense(key, c_in, c_out, zero=False):
     kw, kb = jax.random.split(key)
     return {"w": jax.random.uniform(kw, (c_in, c_out), jnp.float32, -bound, bound),
             "b": jax.random.uniform(kb, (c_out,), jnp.float32, -bound, bound)}
-
-
-def _ln_init(c):
-    return {"gamma": jnp.ones((c,), jnp.float32), "beta": jnp.zeros((c,), jnp.float32)}
-
-
-def _ln(x, p, eps=1e-5):
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.var(x, axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps) * p["gamma"] + p["beta"]
 
 
 def _lin(p, x):
