@@ -47,6 +47,8 @@ class ModelConfig:
     refine_iters: int = 0            # needs contact_head: at inference, this many rounds of trimmed ICP between the
                                      # parts' predicted contact points (jax_assembly.model.refine); 0 = off
     refine_fraction: float = 0.15    # refinement: the fraction of a part's points (top contact logits) it aligns
+    refine_consensus: bool = False   # refinement: then move the refined assembly by the rigid motion that best maps
+                                     # it onto the network's (every part votes for the absolute pose)
     part_context: int = 0            # fa encoder: >0 lets the parts see each other: invariant attention across the
                                      # parts of an object (this many channels) scales and shifts every part's
                                      # pooled branch features (jax_assembly.model.context); 0 = parts posed alone

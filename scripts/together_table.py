@@ -32,9 +32,12 @@ PROBES = (("probe14", "probe14 (mating, 14 objects, 112 samples)"),
 
 def _label(name):
     base, _, rounds = name.partition("_refine")
+    rounds, _, consensus = rounds.partition("_")
     text = LABELS.get(base, base)
     if rounds:
         text += f"; at inference, {rounds} rounds of contact refinement (`bin/eval --set model.refine_iters={rounds}`)"
+    if consensus:
+        text += " and the consensus pose (`--set model.refine_consensus=True`)"
     return base, text
 
 

@@ -123,7 +123,7 @@ def test_icp_on_the_true_contact_points_puts_perturbed_parts_back():
 
 CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
                   head_trans="vector", vn_head_channels=(8, 4), head_hidden=16, recon=False, adv=False, te=False,
-                  contact_head=True, refine_iters=4, refine_fraction=1.0)
+                  contact_head=True, refine_iters=4, refine_fraction=1.0, refine_consensus=True)
 
 
 def test_refined_assembly_keeps_the_contract():
@@ -156,3 +156,27 @@ def test_refinement_needs_the_contact_head():
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, contact_head=False))
     with pytest.raises(ValueError, match="refine"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_fraction=0.0))
+
+
+def test_consensus_moves_the_refined_assembly_rigidly_towards_the_network():
+    """``consensus``: the refined parts keep their poses relative to each other, and the assembly
+    as a whole lands closer to the network's than the anchored refinement (least squares over all
+    points, so never farther)."""
+    b = _wavy_halves(6, N=120, seed=4)
+    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
+    Rg, tg = jnp.asarray(b["rot"]), jnp.asarray(b["trans"])
+    labels = losses.contact_labels(g.apply_pose(Rg, tg, pts), mask, 0.04)
+    logits = jnp.where(labels, 4.0, -4.0)
+    Rp, tp = _perturbed(b, 25.0, seed=6)
+    run = jax.jit(refine_poses, static_argnames=("iters", "fraction", "consensus"))
+    Ra, ta = run(pts, mask, Rp, tp, logits, iters=8, fraction=0.3)
+    Rc, tc = run(pts, mask, Rp, tp, logits, iters=8, fraction=0.3, consensus=True)
+    rel = lambda R, t: (jnp.einsum("bji,bjk->bik", R[:, 0], R[:, 1]),                   # R_0^T R_1
+                        jnp.einsum("bij,bj->bi", jnp.swapaxes(R[:, 0], -1, -2), t[:, 1] - t[:, 0]))
+    for x, y in zip(rel(Ra, ta), rel(Rc, tc)):
+        chex.assert_trees_all_close(x, y, atol=2e-5, rtol=0)
+    posed = lambda R, t: jnp.einsum("bpij,bpnj->bpni", R, pts) + t[:, :, None]
+    gap = lambda R, t: jnp.mean(jnp.sum((posed(R, t) - posed(Rp, tp)) ** 2, -1), axis=(1, 2))
+    assert bool(jnp.all(gap(Rc, tc) <= gap(Ra, ta) + 1e-7))
+    assert float(jnp.mean(gap(Rc, tc))) < 0.8 * float(jnp.mean(gap(Ra, ta)))
+    assert float(jnp.max(jnp.abs(Rc - Ra))) > 1e-3   # the anchor moved too

@@ -216,7 +216,7 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
     if cfg.refine_iters and refine:
         extra.update(rot_net=R, trans_net=trans)
         R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
-                                cfg.refine_fraction)
+                                cfg.refine_fraction, cfg.refine_consensus)
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
 
 

@@ -63,10 +63,13 @@ TAU = 0.05
 
 
 def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPxN, iters: int,
-                 fraction: float = 0.15):
+                 fraction: float = 0.15, consensus: bool = False):
     """The poses after ``iters`` rounds of ICP between the parts' contact sets (see the module
     docstring); ``fraction`` of every part's points form its contact set. Returns
-    ``(rot, trans)``; padded parts and the anchor keep theirs."""
+    ``(rot, trans)``; padded parts keep theirs, and so does the anchor unless ``consensus``:
+    then the refined assembly is finally moved by the one rigid motion that best maps all its
+    points onto the network's assembly (every part votes for where the object is, not only the
+    largest)."""
     mask = mask_BxP.astype(bool)
     B, P, N, _ = points_BxPxNx3.shape
     k = max(4, min(N, int(round(fraction * N))))
@@ -94,4 +97,13 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
         go = moves[..., None]
         return jnp.where(go[..., None], R_new, R), jnp.where(go, t_new, t)
 
-    return jax.lax.fori_loop(0, iters, step, (rot_BxPx3x3, trans_BxPx3))
+    R, t = jax.lax.fori_loop(0, iters, step, (rot_BxPx3x3, trans_BxPx3))
+    if consensus:
+        refined = jnp.einsum("bpij,bpnj->bpni", R, points_BxPxNx3) + t[:, :, None]
+        network = jnp.einsum("bpij,bpnj->bpni", rot_BxPx3x3, points_BxPxNx3) + trans_BxPx3[:, :, None]
+        w = jnp.broadcast_to(mask[..., None], refined.shape[:-1]).astype(refined.dtype).reshape(B, -1)
+        G, s = rigid_fit(refined.reshape(B, -1, 3), network.reshape(B, -1, 3), w)          # B x 3 x 3, B x 3
+        R_c = jnp.einsum("bij,bpjk->bpik", G, R)
+        t_c = jnp.einsum("bij,bpj->bpi", G, t) + s[:, None]
+        R, t = jnp.where(mask[..., None, None], R_c, R), jnp.where(mask[..., None], t_c, t)
+    return R, t
