@@ -44,7 +44,7 @@ class ModelConfig:
     fa_branches: str = "average"     # fa encoder: "average" the four sign-flip branches (frame averaging) |
                                      # "hypotheses": pose each branch, keep the best-scored (loss.branch trains
                                      # the score); a part its flips map onto itself still gets a pose
-    refine_iters: int = 0            # needs contact_head: at inference, this many rounds of trimmed ICP between the
+    refine_iters: int = 0            # needs contact_head: at inference, this many rounds of soft-match ICP between the
                                      # parts' predicted contact points (jax_assembly.model.refine); 0 = off
     refine_fraction: float = 0.15    # refinement: the fraction of a part's points (top contact logits) it aligns
     refine_consensus: bool = False   # refinement: then move the refined assembly by the rigid motion that best maps

@@ -71,10 +71,7 @@ def contact_labels(gt_BxPxNx3, mask_BxP, radius):
     valid = jnp.repeat(mask_BxP.astype(bool), N, axis=1)                   # B x P*N
 
     def one(p):
-        d2 = jnp.sum((gt[:, p, :, None, :] - flat[:, None, :, :]) ** 2, -1)   # B x N x P*N
-        other = valid & (owner != p)[None]
-        d2 = jnp.where(other[:, None, :], d2, jnp.inf)
-        return jnp.min(d2, axis=-1) < radius * radius                      # B x N
+        return g.nearest_sq_dists(gt[:, p], flat, valid & (owner != p)[None]) < radius * radius   # B x N
 
     labels = jnp.moveaxis(jax.lax.map(one, jnp.arange(P)), 0, 1)           # B x P x N
     return labels & mask_BxP.astype(bool)[..., None]

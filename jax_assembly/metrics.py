@@ -65,11 +65,9 @@ def _per_object(x_BxP, mask_BxP):
 
 
 def anchor_index(points_BxPxNx3, mask_BxP):
-    """Index ``[B]`` of each object's largest valid part: the largest RMS radius of its
-    points about their centroid (independent of the part's pose)."""
-    c = jnp.mean(points_BxPxNx3, axis=-2, keepdims=True)
-    r2 = jnp.mean(jnp.sum((points_BxPxNx3 - c) ** 2, axis=-1), axis=-1)            # B x P
-    return jnp.argmax(jnp.where(mask_BxP, r2, -1.0), axis=-1)
+    """Index ``[B]`` of each object's anchor: its largest valid part
+    (:func:`jax_assembly.geometry.largest_part`)."""
+    return g.largest_part(points_BxPxNx3, mask_BxP)
 
 
 def anchored_poses(rot_pred, trans_pred, rot_gt, trans_gt, anchor_B):

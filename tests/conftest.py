@@ -38,3 +38,25 @@ def bar_samples(n, P=3, N=32, seed=0, min_parts=2):
     return {"points": pts, "mask": mask, "rot": rot, "trans": trans,
             "num_parts": mask.sum(1).astype(np.int32),
             "category": np.array(["Bar"] * n), "sample_id": np.array([f"bar/{i}" for i in range(n)])}
+
+
+def gaussian_parts(seed, B=2, P=3, N=48):
+    """Anisotropic random parts ``[B, P, N, 3]`` of an object of unit size (as the data is
+    normalised), each at a random offset (jax arrays)."""
+    import jax
+    import jax.numpy as jnp
+    key = jax.random.PRNGKey(seed)
+    pts = jax.random.normal(key, (B, P, N, 3)) * jnp.array([0.2, 0.12, 0.06])
+    return pts + 0.3 * jax.random.normal(jax.random.fold_in(key, 1), (B, P, 1, 3))
+
+
+def move_part(pts, b, p, Q, shift=None):
+    """``pts`` with part ``p`` of object ``b`` turned by ``Q`` about its centroid (and shifted)."""
+    c = pts[b, p].mean(0)
+    return pts.at[b, p].set((pts[b, p] - c) @ Q.T + c + (0 if shift is None else shift))
+
+
+def grow_part(pts, p, factor):
+    """``pts`` with part ``p`` of every object scaled by ``factor`` about its centroid."""
+    c = pts[:, p].mean(1, keepdims=True)
+    return pts.at[:, p].set(c + factor * (pts[:, p] - c))

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import gaussian_parts, grow_part, move_part
 
 import jax_assembly as ja
 from jax_assembly import geometry as g
@@ -28,14 +29,7 @@ TOL = float32_atol(1.0, depth=12, width=N)  # poses of size 1 through ~12 layers
 
 
 def _parts(seed, B=2, P=3):
-    key = jax.random.PRNGKey(seed)
-    pts = jax.random.normal(key, (B, P, N, 3)) * jnp.array([0.2, 0.12, 0.06])
-    return pts + 0.3 * jax.random.normal(jax.random.fold_in(key, 1), (B, P, 1, 3))
-
-
-def _move(pts, b, p, Q, shift):
-    c = pts[b, p].mean(0)
-    return pts.at[b, p].set((pts[b, p] - c) @ Q.T + c + shift)
+    return gaussian_parts(seed, B, P, N)
 
 
 def _assembled(out, pts):
@@ -66,7 +60,7 @@ def test_every_part_moved_on_its_own_leaves_the_assembly(live, seed):
         for p in range(3):
             Q = g.random_rotation(jax.random.PRNGKey(100 * seed + 3 * b + p))
             shift = 0.4 * jax.random.normal(jax.random.PRNGKey(200 * seed + 3 * b + p), (3,))
-            moved = _move(moved, b, p, Q, shift)
+            moved = move_part(moved, b, p, Q, shift)
             if (b, p) == (0, 1):
                 Q01 = Q
     out_m = fwd(moved, mask)
@@ -80,8 +74,7 @@ def test_a_part_reads_the_other_parts_shapes_not_their_order_or_padding(live):
     pts = _parts(3)
     mask = jnp.array([[True, True, True], [True, True, False]])
     out = fwd(pts, mask)
-    c = pts[:, 2].mean(1, keepdims=True)
-    bigger = pts.at[:, 2].set(c + 1.8 * (pts[:, 2] - c))
+    bigger = grow_part(pts, 2, 1.8)
     out_b = fwd(bigger, mask)
     # part 2 of object 0 is real: parts 0 and 1 change, rotation and translation
     assert float(jnp.max(jnp.abs(out_b["rot"][0, :2] - out["rot"][0, :2]))) > 1e-2
@@ -103,8 +96,7 @@ def test_without_the_context_the_other_parts_do_not_matter():
     params = ja.init_params(jax.random.PRNGKey(0), BASE)
     fwd = jax.jit(lambda pts: forward(params, pts, jnp.ones((2, 3), bool), BASE))
     pts = _parts(3)
-    c = pts[:, 2].mean(1, keepdims=True)
-    out, out_b = fwd(pts), fwd(pts.at[:, 2].set(c + 1.8 * (pts[:, 2] - c)))
+    out, out_b = fwd(pts), fwd(grow_part(pts, 2, 1.8))
     chex.assert_trees_all_close(out_b["rot"][:, :2], out["rot"][:, :2], atol=TOL, rtol=0)
 
 

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import gaussian_parts, grow_part, move_part
 from jax_assembly.testing import float32_atol as reorder_atol
 
 import jax_assembly as ja
@@ -43,20 +44,13 @@ def _assert_same_poses(got, want, what):
 
 
 def _parts(seed, B=2, P=3):
-    # anisotropic random parts of an object of unit size (as the data is normalised)
-    key = jax.random.PRNGKey(seed)
-    pts = jax.random.normal(key, (B, P, N, 3)) * jnp.array([0.2, 0.12, 0.06])
-    return pts + 0.3 * jax.random.normal(jax.random.fold_in(key, 1), (B, P, 1, 3))
+    return gaussian_parts(seed, B, P, N)
 
 
 def _rot(seed):
     return g.random_rotation(jax.random.PRNGKey(1000 + seed))
 
 
-def _rotate_part(pts, b, p, Q, shift=None):
-    c = pts[b, p].mean(0)
-    new = (pts[b, p] - c) @ Q.T + c + (0 if shift is None else shift)
-    return pts.at[b, p].set(new)
 
 
 @pytest.fixture(scope="module", params=["mlp", "vn"])
@@ -85,7 +79,7 @@ def test_H_equivariant_to_own_rotation_invariant_to_others(h_setup, seed):
     mask = jnp.ones(pts.shape[:2], bool)
     H = fwd(pts, mask)["H"]
     Q = _rot(seed)
-    H_i = fwd(_rotate_part(pts, 0, 1, Q), mask)["H"]
+    H_i = fwd(move_part(pts, 0, 1, Q), mask)["H"]
     # part 1 rotated: its H rotates (H @ Q.T), the others' H are unchanged
     assert _rel(H_i[0, 1], H[0, 1] @ Q.T) <= reorder_atol(depth=DEPTH, width=N)
     tol = reorder_atol(depth=DEPTH, width=N)  # relative: _rel divides by the size
@@ -107,7 +101,7 @@ def test_residual_correlation_keeps_the_part_and_its_symmetries():
     _close(out["H"], want, what="H = F + correlation")
     assert _rel(out["H"], out["F"]) > 1e-2  # the correlation term is there
     Q = _rot(7)
-    H_i = fwd(_rotate_part(pts, 0, 2, Q), mask)["H"]
+    H_i = fwd(move_part(pts, 0, 2, Q), mask)["H"]
     assert _rel(H_i[0, 2], out["H"][0, 2] @ Q.T) <= reorder_atol(depth=DEPTH, width=N)
     tol = reorder_atol(depth=DEPTH, width=N)
     assert _rel(H_i[0, 0], out["H"][0, 0]) <= tol and _rel(H_i[0, 1], out["H"][0, 1]) <= tol
@@ -133,7 +127,7 @@ def test_assembly_invariances(setup, seed):
     Q = _rot(seed)
     shift = jnp.array([0.3, -0.5, 0.2])
     # rotate + translate another part (part 2): part 0's assembled points do not move
-    moved = _rotate_part(pts, 0, 2, Q, shift)
+    moved = move_part(pts, 0, 2, Q, shift)
     out = _assembled_pts(fwd(moved, mask), moved)
     np.testing.assert_allclose(np.asarray(out[0, 0]), np.asarray(ref[0, 0]), atol=1e-4)
     np.testing.assert_allclose(np.asarray(out[0, 1]), np.asarray(ref[0, 1]), atol=1e-4)
@@ -142,7 +136,7 @@ def test_assembly_invariances(setup, seed):
     out = _assembled_pts(fwd(moved, mask), moved)
     np.testing.assert_allclose(np.asarray(out[0, 0]), np.asarray(ref[0, 0]), atol=1e-4)
     # rotate part 0 itself: invariant only with the equivariant head
-    moved = _rotate_part(pts, 0, 0, Q)
+    moved = move_part(pts, 0, 0, Q)
     out = _assembled_pts(fwd(moved, mask), moved)
     err = float(jnp.max(jnp.abs(out[0, 0] - ref[0, 0])))
     if cfg.rot_head == "vn":
@@ -408,7 +402,7 @@ def test_reconstruction_is_invariant_to_the_part_pose():
     mask = jnp.ones(pts.shape[:2], bool)
     rec = jax.jit(lambda p: decode(params, forward(params, p, mask, cfg)["inv"], cfg))
     base = rec(pts)
-    moved = rec(_rotate_part(pts, 0, 2, _rot(40), shift=jnp.array([0.5, -0.2, 0.1])))
+    moved = rec(move_part(pts, 0, 2, _rot(40), shift=jnp.array([0.5, -0.2, 0.1])))
     assert base.shape == (2, 3, cfg.recon_points, 3)
     assert _rel(moved, base) <= 1e-4
     assert _rel(moved[0, 2], base[0, 2] @ _rot(40).T) > 1e-2  # not trivially constant in the pose
@@ -429,10 +423,10 @@ def test_equivariance_at_the_default_widths(model):
     fwd = jax.jit(lambda p: forward(params, p, mask, cfg))
     out = fwd(pts)
     Q = _rot(50)
-    out_q = fwd(_rotate_part(pts, 0, 1, Q))
+    out_q = fwd(move_part(pts, 0, 1, Q))
     assert _rel(out_q["rot"][0, 1], out["rot"][0, 1] @ Q.T) <= 1e-3
     assert _rel(out_q["rot"][0, 0], out["rot"][0, 0]) <= 1e-3
-    assert _rel(_assembled_pts(out_q, _rotate_part(pts, 0, 1, Q)), _assembled_pts(out, pts)) <= 1e-3
+    assert _rel(_assembled_pts(out_q, move_part(pts, 0, 1, Q)), _assembled_pts(out, pts)) <= 1e-3
 
 
 @pytest.mark.parametrize("encoder", ["fa"])
@@ -476,10 +470,10 @@ def test_fa_mlp_keeps_the_equivariance_and_adds_its_layers(seed):
     pts = _parts(40 + seed)
     out = fwd(pts)
     Q = _rot(70 + seed)
-    out_q = fwd(_rotate_part(pts, 1, 2, Q))
+    out_q = fwd(move_part(pts, 1, 2, Q))
     assert _rel(out_q["rot"][1, 2], out["rot"][1, 2] @ Q.T) <= 1e-3
     assert _rel(out_q["rot"][1, :2], out["rot"][1, :2]) <= 1e-4 and _rel(out_q["rot"][0], out["rot"][0]) <= 1e-4
-    assert _rel(_assembled_pts(out_q, _rotate_part(pts, 1, 2, Q)), _assembled_pts(out, pts)) <= 1e-3
+    assert _rel(_assembled_pts(out_q, move_part(pts, 1, 2, Q)), _assembled_pts(out, pts)) <= 1e-3
     # the MLP is used: zeroing its last layer's LayerNorm scale and shift changes the poses
     zeroed = jax.tree_util.tree_map(lambda x: x, params)
     zeroed["gen"]["encoder"]["mlp"][-1]["ln"] = {"gamma": jnp.zeros(12), "beta": jnp.zeros(12)}
@@ -517,7 +511,7 @@ def test_translation_context_keeps_the_assembly_invariant(seed):
     moved = pts
     for b in range(2):
         for p in range(3):
-            moved = _rotate_part(moved, b, p, _rot(10 * seed + 3 * b + p),
+            moved = move_part(moved, b, p, _rot(10 * seed + 3 * b + p),
                                  shift=0.3 * jax.random.normal(jax.random.PRNGKey(100 * seed + 3 * b + p), (3,)))
     out_m = fwd(moved, mask)
     m = np.asarray(mask)
@@ -531,8 +525,7 @@ def test_translation_context_reads_the_other_parts():
     pts = _parts(30)
     mask = jnp.array([[True, True, True], [True, True, False]])
     out = fwd(pts, mask)
-    c = pts[:, 2].mean(1, keepdims=True)
-    bigger = pts.at[:, 2].set(c + 2.0 * (pts[:, 2] - c))
+    bigger = grow_part(pts, 2, 2.0)
     out_b = fwd(bigger, mask)
     assert _rel(out_b["trans"][0, 0], out["trans"][0, 0]) > 1e-2          # part 2 of object 0 is real
     assert _rel(out_b["rot"][0, 0], out["rot"][0, 0]) <= 1e-5              # rotations do not read the context
@@ -604,7 +597,7 @@ def test_hypotheses_are_equivariant_and_permute_with_their_scores(seed):
     for b in range(2):
         for p in range(3):
             Qs[b, p] = _rot(70 + 10 * seed + 3 * b + p)
-            moved = _rotate_part(moved, b, p, Qs[b, p], shift=0.2 * jax.random.normal(jax.random.PRNGKey(b * 3 + p), (3,)))
+            moved = move_part(moved, b, p, Qs[b, p], shift=0.2 * jax.random.normal(jax.random.PRNGKey(b * 3 + p), (3,)))
     out_m = fwd(moved, mask)
     m = np.asarray(mask)
     assert _rel(_assembled(out_m, moved)[m], _assembled(out, pts)[m]) <= 1e-3

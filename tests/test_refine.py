@@ -15,7 +15,7 @@ from jax_assembly import geometry as g
 from jax_assembly import losses, metrics
 from jax_assembly.config import ModelConfig
 from jax_assembly.model import forward
-from jax_assembly.model.refine import largest_part, refine_poses, rigid_fit
+from jax_assembly.model.refine import refine_poses, rigid_fit
 
 
 def test_rigid_fit_recovers_a_random_motion_and_matches_scipy():
@@ -44,10 +44,17 @@ def test_rigid_fit_recovers_a_random_motion_and_matches_scipy():
     chex.assert_trees_all_equal(tt, jnp.zeros(3))
 
 
-def test_largest_part_is_the_metrics_anchor():
-    b = bar_samples(6, P=4, N=32, seed=3)
-    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
-    chex.assert_trees_all_equal(largest_part(pts, mask), metrics.anchor_index(pts, mask))
+def test_largest_part_ignores_padded_slots():
+    """The anchor (the largest valid part by RMS radius) in any pose and slot; a larger padded slot
+    does not count."""
+    rng = np.random.default_rng(3)
+    unit = rng.normal(size=(20, 3))
+    sizes = np.array([[0.1, 0.5, 0.2], [0.3, 0.2, 0.9], [0.4, 0.6, 0.2]])
+    pts = unit * sizes[..., None, None]
+    pts = pts @ Rotation.random(3, random_state=rng).as_matrix()[:, None].swapaxes(-1, -2) + 5.0
+    mask = np.array([[True, True, True], [True, True, False], [True, False, True]])
+    got = np.asarray(g.largest_part(jnp.asarray(pts, jnp.float32), jnp.asarray(mask)))
+    np.testing.assert_array_equal(got, [1, 0, 0])
 
 
 def _perturbed(b, deg, seed):

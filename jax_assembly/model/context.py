@@ -24,19 +24,11 @@ import math
 import jax
 import jax.numpy as jnp
 
+from .encoder import _dense_init as _dense
 from .encoder import _layer_norm as _ln
 from .encoder import _layer_norm_init as _ln_init
 
 __all__ = ["context_init", "context_apply", "film_init", "film_apply"]
-
-
-def _dense(key, c_in, c_out, zero=False):
-    if zero:
-        return {"w": jnp.zeros((c_in, c_out), jnp.float32), "b": jnp.zeros((c_out,), jnp.float32)}
-    bound = 1.0 / math.sqrt(c_in)
-    kw, kb = jax.random.split(key)
-    return {"w": jax.random.uniform(kw, (c_in, c_out), jnp.float32, -bound, bound),
-            "b": jax.random.uniform(kb, (c_out,), jnp.float32, -bound, bound)}
 
 
 def _lin(p, x):
@@ -80,7 +72,7 @@ def context_apply(params, s_BxPxD, mask_BxP, heads: int):
 def film_init(key, width: int, channels: int):
     """The context's scale and shift of ``channels`` pooled channels, zero at initialisation."""
     del key
-    return _dense(None, width, 2 * channels, zero=True)
+    return {"w": jnp.zeros((width, 2 * channels), jnp.float32), "b": jnp.zeros((2 * channels,), jnp.float32)}
 
 
 def film_apply(params, z_xC, g_xDxG):

@@ -83,7 +83,7 @@ def init_params(key, config):
     f = cfg.f
     gen = {"encoder": encoder_init(ks[0], cfg), "head": pose_head_init(ks[2], cfg)}
     if cfg.part_context:
-        g = cfg.fa_mlp[-1] if cfg.fa_mlp else 2 * cfg.fa_width + 1 + (cfg.fa_width + 3 if cfg.contact_pool else 0)
+        g = gen["encoder"]["to_F"]["w"].shape[0]  # the pooled branch feature's width
         gen["context"] = {"attn": context_init(ks[5], g, cfg.part_context, cfg.part_context_heads),
                           "film": film_init(ks[6], cfg.part_context, g)}
     if cfg.corr:

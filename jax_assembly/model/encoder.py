@@ -276,7 +276,7 @@ def fa_encoder_init(key, cfg):
         kc1, kc2 = jax.random.split(jax.random.fold_in(ks[6], 1))
         params["contact"] = dict(_dense_init(kc2, cfg.contact_mlp, 1), ln=_layer_norm_init(cfg.contact_mlp),
                                  hidden=_dense_init(kc1, w + 2 * w + 1, cfg.contact_mlp))
-    elif cfg.contact_head or cfg.contact_pool:
+    elif cfg.contact_head:
         params["contact"] = _dense_init(jax.random.fold_in(ks[6], 1), w, 1)
     return params
 
@@ -322,7 +322,7 @@ def fa_pool(params, pts_Nx3, cfg):
     """The first half of :func:`fa_encoder_branches`: ``(g_DxG, frames_Dx3x3, scale,
     contact_N)``, each branch's pooled feature (after ``model.fa_mlp``), the branch frames, the
     RMS radius and, with ``model.contact_head``, every point's contact logit (the mean over the
-    branches of a linear map of its point feature: invariant; else ``None``). The mean of ``g``
+    branches of the contact head on its point feature: invariant; else ``None``). The mean of ``g``
     over the branches is invariant (a rotation permutes the branches)."""
     frames, scale = _frames(cfg, pts_Nx3)
     idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)

@@ -28,16 +28,7 @@ import jax.numpy as jnp
 
 from .. import geometry as g
 
-__all__ = ["rigid_fit", "largest_part", "SIGMA", "TAU", "refine_poses"]
-
-
-def largest_part(points_BxPxNx3, mask_BxP):
-    """Index ``[B]`` of every object's largest valid part (largest RMS radius about its centroid,
-    independent of its pose): the anchor of the anchored metrics
-    (:func:`jax_assembly.metrics.anchor_index` chooses it the same way)."""
-    c = jnp.mean(points_BxPxNx3, axis=-2, keepdims=True)
-    r2 = jnp.mean(jnp.sum((points_BxPxNx3 - c) ** 2, axis=-1), axis=-1)
-    return jnp.argmax(jnp.where(mask_BxP, r2, -1.0), axis=-1)
+__all__ = ["rigid_fit", "SIGMA", "TAU", "refine_poses"]
 
 
 def rigid_fit(src_xNx3, dst_xNx3, w_xN):
@@ -76,11 +67,12 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     top, idx = jax.lax.top_k(logits_BxPxN, k)                                        # B x P x k
     src = jnp.take_along_axis(points_BxPxNx3, idx[..., None], axis=-2)              # B x P x k x 3 (input frame)
     prob = jax.nn.sigmoid(top) * mask[..., None]
-    anchor = largest_part(points_BxPxNx3, mask)
+    anchor = g.largest_part(points_BxPxNx3, mask)
     moves = mask & (jnp.arange(P)[None] != anchor[:, None])                          # B x P
     other = mask[:, None, :] & ~jnp.eye(P, dtype=bool)[None]                         # B x P(i) x P(j)
     log_b = jnp.where(jnp.repeat(other, k, axis=-1), jnp.log(jnp.maximum(prob.reshape(B, 1, P * k), 1e-12)),
                       -jnp.inf)                                                      # B x P x P*k
+    has_other = jnp.any(other, axis=-1)[..., None]                                   # B x P x 1
 
     def step(_, pose):
         R, t = pose
@@ -90,7 +82,7 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
         a = jax.nn.softmax(log_b[:, :, None, :] - d2 / (2 * SIGMA ** 2), axis=-1)
         dst = jnp.einsum("bpkm,bpmd->bpkd", a, flat)
         e2 = jnp.sum((dst - posed) ** 2, axis=-1)
-        w = prob * jnp.exp(-e2 / (2 * TAU ** 2)) * jnp.any(other, axis=-1)[..., None]
+        w = prob * jnp.exp(-e2 / (2 * TAU ** 2)) * has_other
         dR, dt = rigid_fit(posed, dst, w)
         R_new = jnp.einsum("bpij,bpjk->bpik", dR, R)
         t_new = jnp.einsum("bpij,bpj->bpi", dR, t) + dt
