@@ -175,6 +175,9 @@ class TrainConfig:
     init_from: str = ""              # warm start: a run dir / checkpoint / shipped name whose parameters
                                      # initialise a new run (fresh optimisers, step 0); a resumable
                                      # checkpoint in the work dir takes precedence
+    init_partial: bool = False       # warm start into a larger model: parameters the checkpoint lacks
+                                     # (a new head) keep their initialisation; every parameter it has
+                                     # must still match
 
 
 @dataclass(frozen=True)

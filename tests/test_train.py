@@ -487,11 +487,45 @@ def test_warm_start_takes_the_parameters_and_starts_fresh_optimisers(tmp_path, d
         warm_start(create_state(jax.random.PRNGKey(0), other), str(tmp_path / "a"), other)
 
 
+def test_partial_warm_start_adds_a_head_to_a_trained_model(tmp_path, data):
+    from jax_assembly.train import warm_start
+    from jax_assembly.train.loop import fresh_parameters
+    cfg = tiny_config(steps=2, log_every=1, ckpt_every=1)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, encoder="fa", fa_channels=4, fa_width=8))
+    src = lambda: ArrayBatchSource({k: data[k] for k in BATCH_KEYS}, batch_size=4, seed=0)
+    source = train(cfg, str(tmp_path / "a"), src(), progress=False, log=lambda s: None, stop_at=1)
+    bigger = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, contact_head=True))
+    fresh = create_state(jax.random.PRNGKey(1), bigger)
+    flat = lambda t: {jax.tree_util.keystr(p): np.asarray(a) for p, a in jax.tree_util.tree_flatten_with_path(t)[0]}
+    new_keys = set(flat(fresh.params["gen"])) - set(flat(source.params["gen"]))
+    assert new_keys and all("contact" in k for k in new_keys)
+    # without init_partial the added head is refused, with a hint
+    with pytest.raises(ValueError, match="init_partial"):
+        warm_start(fresh, str(tmp_path / "a"), bigger)
+    part = dataclasses.replace(bigger, train=dataclasses.replace(bigger.train, init_partial=True))
+    assert fresh_parameters(fresh, str(tmp_path / "a")) == sorted(new_keys)
+    warm = warm_start(fresh, str(tmp_path / "a"), part)
+    got, old, init = flat(warm.params["gen"]), flat(source.params["gen"]), flat(fresh.params["gen"])
+    assert set(got) == set(init)
+    for k in got:   # the checkpoint's parameters taken, the new head's as initialised
+        np.testing.assert_array_equal(got[k], old[k] if k in old else init[k], err_msg=k)
+    assert _trees_equal(warm.params["disc"], source.params["disc"])
+    # a parameter of the checkpoint with another shape is still refused
+    wider = dataclasses.replace(part, model=dataclasses.replace(part.model, feat_dim=2 * part.model.feat_dim))
+    with pytest.raises(ValueError, match="same shape"):
+        warm_start(create_state(jax.random.PRNGKey(0), wider), str(tmp_path / "a"), wider)
+    # through train(): the log names the parameters left initialised
+    logs = []
+    train(dataclasses.replace(part, train=dataclasses.replace(part.train, init_from=str(tmp_path / "a"))),
+          str(tmp_path / "b"), src(), progress=False, log=logs.append, stop_at=0)
+    assert any("kept their initialisation" in s and sorted(new_keys)[0] in s for s in logs)
+
+
 def test_train_step_is_shared_by_configs_that_differ_only_outside_the_step():
     from jax_assembly.train import make_train_step
     cfg = tiny_config()
     same = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, log_every=7, eval_every=9, ckpt_every=11,
-                                                              init_from="somewhere"))
+                                                              init_from="somewhere", init_partial=True))
     assert make_train_step(same) is make_train_step(cfg)
     for change in (dict(lr=2 * cfg.train.lr), dict(clip_norm=0.5), dict(steps=cfg.train.steps + 1)):
         other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **change))

@@ -154,9 +154,12 @@ def warm_start(state: TrainState, source: str, config: Config) -> TrainState:
     states for them; step and rng as in ``state``).
 
     The generator's parameters must match ``config``'s model exactly (same tree, shapes and
-    dtypes), otherwise a ValueError names the first difference. The discriminator's are taken
-    when the checkpoint holds a matching set and kept as initialised otherwise (shipped
-    checkpoints are inference-only).
+    dtypes), otherwise a ValueError names the first difference. With ``train.init_partial``
+    the model may have parameters the checkpoint lacks (a head added to a trained model):
+    those keep their initialisation; every parameter the checkpoint has must still be in the
+    model with the same shape and dtype. The discriminator's are taken when the checkpoint
+    holds a matching set and kept as initialised otherwise (shipped checkpoints are
+    inference-only).
     """
     params, _ = load_checkpoint(source)
     if params.get("gen") is None:
@@ -167,16 +170,35 @@ def warm_start(state: TrainState, source: str, config: Config) -> TrainState:
         if got is None or not jax.tree_util.tree_leaves(state.params[part]):
             continue
         want, have = _leaf_shapes(state.params[part]), _leaf_shapes(got)
-        if want != have:
+        partial = part == "gen" and config.train.init_partial
+        if partial:
+            bad = sorted(k for k in have if want.get(k) != have[k])
+        else:
+            bad = sorted(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
+        if bad:
             if part == "disc":
                 continue
-            path = min(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
+            path = bad[0]
+            hint = ("every parameter of the checkpoint must be in the model with the same shape"
+                    if partial else "warm starts need the same architecture (train.init_partial=True "
+                    "keeps the initialisation of parameters the checkpoint lacks)")
             raise ValueError(f"train.init_from={source!r}: its generator does not match this config's model "
                              f"({path} is {have.get(path, 'missing')} there, {want.get(path, 'missing')} here); "
-                             f"warm starts need the same architecture")
-        new[part] = jax.tree_util.tree_map(lambda a, b: jnp.asarray(b, a.dtype), state.params[part], got)
+                             f"{hint}")
+        flat = {jax.tree_util.keystr(p): a for p, a in jax.tree_util.tree_flatten_with_path(got)[0]}
+        new[part] = jax.tree_util.tree_map_with_path(
+            lambda p, a: jnp.asarray(flat[jax.tree_util.keystr(p)], a.dtype) if jax.tree_util.keystr(p) in flat else a,
+            state.params[part])
     tx_gen, tx_disc = make_optimizers(config)
     return state.replace(params=new, opt_gen=tx_gen.init(new["gen"]), opt_disc=tx_disc.init(new["disc"]))
+
+
+def fresh_parameters(state: TrainState, source: str) -> list:
+    """Paths of the generator parameters in ``state`` that the checkpoint ``source`` lacks
+    (what a partial warm start leaves initialised)."""
+    params, _ = load_checkpoint(source)
+    have = _leaf_shapes(params.get("gen") or {})
+    return sorted(k for k in _leaf_shapes(state.params["gen"]) if k not in have)
 
 
 def train(
@@ -213,8 +235,10 @@ def train(
         log(f"resumed from step {int(state.step)} ({ckpt.latest.directory})")
         _truncate_log(metrics_path, int(state.step))
     elif t.init_from:
+        fresh = fresh_parameters(state, t.init_from) if t.init_partial else []
         state = warm_start(state, t.init_from, config)
-        log(f"initialised the parameters from {resolve_checkpoint_dir(t.init_from)} (train.init_from)")
+        log(f"initialised the parameters from {resolve_checkpoint_dir(t.init_from)} (train.init_from)"
+            + (f"; {len(fresh)} kept their initialisation (train.init_partial): {', '.join(fresh)}" if fresh else ""))
     start = int(state.step)
     state = _replicate(state, mesh)
     step_fn = make_train_step(config, mesh)

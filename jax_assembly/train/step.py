@@ -61,7 +61,7 @@ def train_step(state: TrainState, batch, config: Config):
 
 
 _NOT_IN_STEP = dict(log_every=0, eval_every=0, eval_samples=0, ckpt_every=0, keep_checkpoints=0, prefetch=0,
-                   init_from="")
+                   init_from="", init_partial=False)
 """Train settings the update step does not read (logging, evaluation, checkpoints, warm start)."""
 
 
