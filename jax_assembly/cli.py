@@ -122,7 +122,8 @@ def eval_main(argv=None):
     p.add_argument("--split", default="val", help="split to evaluate (default: val)")
     p.add_argument("--rotation", help="input rotations: so3 | z | none (default: the run's eval_rotation)")
     p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
-                   help="override data.* entries, e.g. --set data.max_parts=20")
+                   help="override config entries, e.g. --set data.max_parts=20, or the inference-only "
+                   "refinement: --set model.refine_iters=10 --set model.refine_consensus=True")
     p.add_argument("--batch-size", type=int, help="evaluation batch size")
     p.add_argument("--repeats", type=int, default=1,
                    help="evaluate every object this many times, each with fresh points and rotations (default 1)")

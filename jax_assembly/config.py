@@ -49,6 +49,8 @@ class ModelConfig:
     refine_fraction: float = 0.15    # refinement: the fraction of a part's points (top contact logits) it aligns
     refine_consensus: bool = False   # refinement: then move the refined assembly by the rigid motion that best maps
                                      # it onto the network's (every part votes for the absolute pose)
+    refine_starts: int = 0           # refinement: >1 searches, the ICP run from this many turns of the moving parts
+                                     # (the network's pose first) and the best-meeting result kept
     part_context: int = 0            # fa encoder: >0 lets the parts see each other: invariant attention across the
                                      # parts of an object (this many channels) scales and shifts every part's
                                      # pooled branch features (jax_assembly.model.context); 0 = parts posed alone

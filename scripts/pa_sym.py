@@ -2,7 +2,10 @@
 """A trained model's part accuracy up to the indistinguishable turns of each object: the
 measure under which the oracle of ``pa_ceiling.py`` scores 100 %.
 
-    python scripts/pa_sym.py RUN SPLIT OUT.json
+    python scripts/pa_sym.py RUN SPLIT OUT.json [KEY=VALUE ...]
+
+(``KEY=VALUE`` overrides the run's config, as ``bin/eval --set``: e.g.
+``model.refine_iters=10 model.refine_consensus=True`` scores the refined poses.)
 
 For every object, the candidate turns of ``pa_ceiling.py`` (about z by multiples of 10
 degrees, with and without a half turn about x) that map the GT-assembled object onto itself
@@ -21,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jax_assembly as ja
+from jax_assembly.config import override
 from jax_assembly.geometry import apply_pose, masked_mean
 from jax_assembly.metrics import part_correct
 from jax_assembly.model import forward
@@ -48,8 +52,10 @@ def _scores(params, points, mask, rot_gt, trans_gt, config):
     return pa_SxB[0], best.max(0), jnp.argmax(best, 0), ok_SxB.sum(0)
 
 
-def main(run, split, out):
+def main(run, split, out, *assignments):
     params, config = load_checkpoint(run)
+    if assignments:
+        config = override(config, list(assignments))
     ds = open_split(config.data, split, seed=12345, rotation=config.data.eval_rotation)
     bs = config.data.eval_batch_size if config.data.max_parts <= 2 else 2
     pa, pa_sym, turn, n_ok, cats = [], [], [], [], []
@@ -61,7 +67,7 @@ def main(run, split, out):
             lst += list(np.asarray(x)[keep])
         cats += [str(c) for c in np.asarray(b["category"])[keep]]
     pa, pa_sym, turn, n_ok, cats = map(np.asarray, (pa, pa_sym, turn, n_ok, cats))
-    res = {"run": run, "split": split, "objects": int(len(cats)), "candidate_turns": int(S.shape[0]),
+    res = {"run": run, "split": split, "overrides": list(assignments), "objects": int(len(cats)), "candidate_turns": int(S.shape[0]),
            "pa": float(pa.mean()), "pa_sym": float(pa_sym.mean()),
            "identity_best": float(np.mean(turn == 0)), "by_category": {}}
     print(f"{run} on {split} ({len(cats)} objects): PA {100 * pa.mean():.2f} %, "
@@ -83,4 +89,4 @@ if __name__ == "__main__":
     if sys.argv[1:2] in (["-h"], ["--help"]):
         print(__doc__)
         raise SystemExit(0)
-    main(*sys.argv[1:4])
+    main(*sys.argv[1:])

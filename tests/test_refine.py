@@ -15,7 +15,7 @@ from jax_assembly import geometry as g
 from jax_assembly import losses, metrics
 from jax_assembly.config import ModelConfig
 from jax_assembly.model import forward
-from jax_assembly.model.refine import refine_poses, rigid_fit
+from jax_assembly.model.refine import refine_poses, rigid_fit, start_rotations
 
 
 def test_rigid_fit_recovers_a_random_motion_and_matches_scipy():
@@ -128,16 +128,56 @@ def test_icp_on_the_true_contact_points_puts_perturbed_parts_back():
     chex.assert_trees_all_equal(np.asarray(tr)[fixed], np.asarray(tp)[fixed])
 
 
+def test_start_rotations_are_fixed_proper_rotations_starting_with_the_identity():
+    Q = start_rotations(24)
+    assert Q.shape == (24, 3, 3)
+    np.testing.assert_allclose(Q[0], np.eye(3), atol=1e-7)
+    np.testing.assert_allclose(Q @ np.swapaxes(Q, -1, -2), np.broadcast_to(np.eye(3), Q.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(Q), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(start_rotations(24), Q)                 # the same on every call
+    np.testing.assert_array_equal(start_rotations(8), Q[:8])
+    # spread over SO(3): the mean angle from the identity of uniform rotations is pi/2 + 2/pi (~2.21 rad)
+    ang = np.arccos(np.clip((np.trace(Q[1:], axis1=-2, axis2=-1) - 1) / 2, -1, 1))
+    assert 1.7 < ang.mean() < 2.7
+
+
+def test_search_brings_back_parts_turned_beyond_the_basin_of_plain_icp():
+    """The wavy-cut halves with their true contact points; the non-anchor half turned by 120 degrees
+    (far outside plain ICP's reach): from 32 starts the search puts most halves back, the plain
+    refinement at most a quarter. (What it leaves are folds: the half turned by a half turn
+    onto the anchor's side meets the wavy cut nearly as well, which contact points alone cannot
+    tell apart.)"""
+    b = _wavy_halves(8, N=240, seed=7)
+    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
+    Rg, tg = jnp.asarray(b["rot"]), jnp.asarray(b["trans"])
+    labels = losses.contact_labels(g.apply_pose(Rg, tg, pts), mask, 0.04)
+    logits = jnp.where(labels, 4.0, -4.0) + 0.01 * jax.random.normal(jax.random.PRNGKey(1), labels.shape)
+    Rp, tp = _perturbed(b, 120.0, seed=8)
+    run = jax.jit(refine_poses, static_argnames=("iters", "fraction", "starts"))
+    anchor = np.asarray(metrics.anchor_index(pts, mask))
+    moved = np.asarray(mask).copy()
+    moved[np.arange(len(anchor)), anchor] = False
+    err = {}
+    for starts in (0, 32):
+        R, _ = run(pts, mask, Rp, tp, logits, iters=15, fraction=0.3, starts=starts)
+        err[starts] = np.asarray(g.geodesic_distance(R, Rg))[moved]
+    assert np.mean(err[0] < 0.25) <= 0.25, err[0]
+    assert np.mean(err[32] < 0.25) >= 0.5, err[32]
+
+
 CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
                   head_trans="vector", vn_head_channels=(8, 4), head_hidden=16, recon=False, adv=False, te=False,
                   contact_head=True, refine_iters=4, refine_fraction=1.0, refine_consensus=True)
 
 
-def test_refined_assembly_keeps_the_contract():
+@pytest.mark.parametrize("starts", [0, 6])
+def test_refined_assembly_keeps_the_contract(starts):
     """Every part moved by its own uniformly random rotation and shift: the refined assembly is
-    unchanged; the parts' order does not matter; training sees the network's own poses."""
-    params = ja.init_params(jax.random.PRNGKey(0), CFG)
-    fwd = jax.jit(lambda pts, m: forward(params, pts, m, CFG))
+    unchanged; the parts' order does not matter; training sees the network's own poses. With and
+    without the search over starts."""
+    cfg = dataclasses.replace(CFG, refine_starts=starts)
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))
     b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
     pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
     out = fwd(pts, mask)
@@ -154,7 +194,7 @@ def test_refined_assembly_keeps_the_contract():
     perm = jnp.array([1, 2, 0])
     out_p = fwd(pts[:, perm], mask[:, perm])
     chex.assert_trees_all_close(posed(out_p, pts[:, perm]), posed(out, pts)[:, perm], atol=2e-3, rtol=0)
-    raw = forward(params, pts, mask, CFG, refine=False)
+    raw = forward(params, pts, mask, cfg, refine=False)
     chex.assert_trees_all_close(raw["rot"], out["rot_net"], atol=1e-5, rtol=0)
 
 
@@ -163,6 +203,8 @@ def test_refinement_needs_the_contact_head():
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, contact_head=False))
     with pytest.raises(ValueError, match="refine"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_fraction=0.0))
+    with pytest.raises(ValueError, match="refine_starts"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_starts=-1))
 
 
 def test_consensus_moves_the_refined_assembly_rigidly_towards_the_network():

@@ -69,9 +69,9 @@ def init_params(key, config):
     if cfg.refine_iters and not cfg.contact_head:
         raise ValueError("model.refine_iters aligns the parts' predicted contact points: it needs "
                          "model.contact_head=True (a model trained with loss.contact)")
-    if cfg.refine_iters < 0 or not 0 < cfg.refine_fraction <= 1:
-        raise ValueError(f"model.refine_iters must be >= 0 and model.refine_fraction in (0, 1]; got "
-                         f"{cfg.refine_iters}, {cfg.refine_fraction}")
+    if cfg.refine_iters < 0 or not 0 < cfg.refine_fraction <= 1 or cfg.refine_starts < 0:
+        raise ValueError(f"model.refine_iters and model.refine_starts must be >= 0 and model.refine_fraction in "
+                         f"(0, 1]; got {cfg.refine_iters}, {cfg.refine_starts}, {cfg.refine_fraction}")
     if cfg.part_context:
         clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"),
                                        ("fa_branches != 'average'", cfg.fa_branches != "average"),
@@ -216,7 +216,7 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
     if cfg.refine_iters and refine:
         extra.update(rot_net=R, trans_net=trans)
         R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
-                                cfg.refine_fraction, cfg.refine_consensus)
+                                cfg.refine_fraction, cfg.refine_consensus, cfg.refine_starts)
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
 
 

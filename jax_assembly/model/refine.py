@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import geometry as g
 
-__all__ = ["rigid_fit", "SIGMA", "TAU", "refine_poses"]
+__all__ = ["rigid_fit", "SIGMA", "TAU", "MATCH", "PRIOR", "start_rotations", "refine_poses"]
 
 
 def rigid_fit(src_xNx3, dst_xNx3, w_xN):
@@ -53,14 +54,38 @@ TAU = 0.05
 """Robust-kernel scale of the match distances."""
 
 
+def start_rotations(count: int):
+    """``[count, 3, 3]``: the identity, then ``count - 1`` fixed rotations drawn uniformly on SO(3)
+    (normalised Gaussian quaternions from a fixed seed): the restarts of :func:`refine_poses`'s
+    search, the same on every call."""
+    rng = np.random.default_rng(20231)
+    q = rng.normal(size=(max(count - 1, 0), 4))
+    q = np.concatenate([[[1.0, 0.0, 0.0, 0.0]], q / np.linalg.norm(q, axis=-1, keepdims=True)])[:count]
+    with jax.ensure_compile_time_eval():   # a constant, also when called under jit
+        return np.asarray(g.quaternion_to_matrix(jnp.asarray(q, jnp.float32)))
+
+
+MATCH = 0.04
+"""Scale of a contact point's "has a partner" score in the search (``exp(-d^2 / (2 MATCH^2))``)."""
+PRIOR = 0.1
+"""The search's penalty per radian of turn away from the network's relative rotations."""
+
+
 def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPxN, iters: int,
-                 fraction: float = 0.15, consensus: bool = False):
+                 fraction: float = 0.15, consensus: bool = False, starts: int = 0):
     """The poses after ``iters`` rounds of ICP between the parts' contact sets (see the module
     docstring); ``fraction`` of every part's points form its contact set. Returns
     ``(rot, trans)``; padded parts keep theirs, and so does the anchor unless ``consensus``:
     then the refined assembly is finally moved by the one rigid motion that best maps all its
     points onto the network's assembly (every part votes for where the object is, not only the
-    largest)."""
+    largest).
+
+    ``starts > 1`` searches: the ICP runs from ``starts`` initial poses, every moving part's
+    network rotation turned by one of :func:`start_rotations` (the first is the identity)
+    about its posed contact centroid, and each object keeps the run that scores best
+    (:func:`_fit_score`: how many contact points end with a partner, less a penalty for turning
+    away from the network's relative rotations). The turns act in the assembled frame, so the
+    search keeps the equivariance."""
     mask = mask_BxP.astype(bool)
     B, P, N, _ = points_BxPxNx3.shape
     k = max(4, min(N, int(round(fraction * N))))
@@ -74,14 +99,17 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
                       -jnp.inf)                                                      # B x P x P*k
     has_other = jnp.any(other, axis=-1)[..., None]                                   # B x P x 1
 
-    def step(_, pose):
-        R, t = pose
+    def matches(R, t):
         posed = jnp.einsum("bpij,bpkj->bpki", R, src) + t[:, :, None]                # B x P x k x 3
         flat = jnp.broadcast_to(posed.reshape(B, 1, P * k, 3), (B, P, P * k, 3))
         d2 = g.pairwise_sq_dists(posed, flat)                                        # B x P x k x P*k
         a = jax.nn.softmax(log_b[:, :, None, :] - d2 / (2 * SIGMA ** 2), axis=-1)
         dst = jnp.einsum("bpkm,bpmd->bpkd", a, flat)
-        e2 = jnp.sum((dst - posed) ** 2, axis=-1)
+        return posed, dst, jnp.sum((dst - posed) ** 2, axis=-1)
+
+    def step(_, pose):
+        R, t = pose
+        posed, dst, e2 = matches(R, t)
         w = prob * jnp.exp(-e2 / (2 * TAU ** 2)) * has_other
         dR, dt = rigid_fit(posed, dst, w)
         R_new = jnp.einsum("bpij,bpjk->bpik", dR, R)
@@ -89,7 +117,25 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
         go = moves[..., None]
         return jnp.where(go[..., None], R_new, R), jnp.where(go, t_new, t)
 
-    R, t = jax.lax.fori_loop(0, iters, step, (rot_BxPx3x3, trans_BxPx3))
+    def icp(R0, t0):
+        return jax.lax.fori_loop(0, iters, step, (R0, t0))
+
+    if starts > 1:
+        mu = jnp.sum(prob[..., None] * src, axis=-2) / jnp.maximum(jnp.sum(prob, -1), 1e-12)[..., None]   # B x P x 3
+
+        def run(Q):
+            c = jnp.einsum("bpij,bpj->bpi", rot_BxPx3x3, mu) + trans_BxPx3                  # posed contact centroid
+            R0 = jnp.where(moves[..., None, None], jnp.einsum("ij,bpjk->bpik", Q, rot_BxPx3x3), rot_BxPx3x3)
+            t0 = jnp.where(moves[..., None], c - jnp.einsum("bpij,bpj->bpi", R0, mu), trans_BxPx3)
+            R, t = icp(R0, t0)
+            return R, t, _fit_score(mask, moves, anchor, R, rot_BxPx3x3, prob, matches(R, t)[2], has_other)
+
+        Rs, ts, score = jax.lax.map(run, jnp.asarray(start_rotations(starts), points_BxPxNx3.dtype))  # S x ...
+        best = jnp.argmax(score, axis=0)                                                  # B
+        R = jnp.take_along_axis(Rs, best[None, :, None, None, None], axis=0)[0]
+        t = jnp.take_along_axis(ts, best[None, :, None, None], axis=0)[0]
+    else:
+        R, t = icp(rot_BxPx3x3, trans_BxPx3)
     if consensus:
         refined = jnp.einsum("bpij,bpnj->bpni", R, points_BxPxNx3) + t[:, :, None]
         network = jnp.einsum("bpij,bpnj->bpni", rot_BxPx3x3, points_BxPxNx3) + trans_BxPx3[:, :, None]
@@ -99,3 +145,18 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
         t_c = jnp.einsum("bij,bpj->bpi", G, t) + s[:, None]
         R, t = jnp.where(mask[..., None, None], R_c, R), jnp.where(mask[..., None], t_c, t)
     return R, t
+
+
+def _fit_score(mask_BxP, moves_BxP, anchor_B, R, rot_net, prob_BxPxk, e2_BxPxk, has_other_BxPx1):
+    """``[B]``: how well refined parts meet, for the search: the share of the contact mass
+    (contact probabilities of the parts that have another part) whose match lies within about
+    ``MATCH``, less ``PRIOR`` per radian that the moving parts' rotations relative to the anchor
+    are turned away from the network's (the network's relative pose is evidence too)."""
+    w = prob_BxPxk * has_other_BxPx1
+    inlier = jnp.sum(w * jnp.exp(-e2_BxPxk / (2 * MATCH ** 2)), axis=(1, 2)) / jnp.maximum(jnp.sum(w, (1, 2)), 1e-12)
+    pick = lambda x: jnp.take_along_axis(x, anchor_B.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)     # B x 1 x ...
+    rel = jnp.einsum("bpij,bqkj->bpik", R, pick(R))
+    rel_net = jnp.einsum("bpij,bqkj->bpik", rot_net, pick(rot_net))
+    turn = g.geodesic_distance(rel, rel_net)                                                 # B x P
+    turn = jnp.sum(turn * moves_BxP, -1) / jnp.maximum(jnp.sum(moves_BxP, -1), 1)
+    return inlier - PRIOR * turn
