@@ -80,12 +80,14 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     points onto the network's assembly (every part votes for where the object is, not only the
     largest).
 
-    ``starts > 1`` searches: the ICP runs from ``starts`` initial poses, every moving part's
-    network rotation turned by one of :func:`start_rotations` (the first is the identity)
-    about its posed contact centroid, and each object keeps the run that scores best
-    (:func:`_fit_score`: how many contact points end with a partner, less a penalty for turning
-    away from the network's relative rotations). The turns act in the assembled frame, so the
-    search keeps the equivariance."""
+    ``starts > 1`` searches first, one moving part at a time (largest first, the others where
+    they are): the part's rotation is turned by each of :func:`start_rotations` (the first is
+    the identity) about its posed contact centroid, the ICP moves that part alone from each
+    start, and the run that scores best is kept (:func:`_fit_score`: how many of its contact
+    points end with a partner, less a penalty for turning away from the network's relative
+    rotations); then the ICP moves all parts together as without the search. The turns act in
+    the assembled frame, so the search keeps the equivariance, and the order goes by the parts'
+    sizes, not their slots."""
     mask = mask_BxP.astype(bool)
     B, P, N, _ = points_BxPxNx3.shape
     k = max(4, min(N, int(round(fraction * N))))
@@ -107,35 +109,40 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
         dst = jnp.einsum("bpkm,bpmd->bpkd", a, flat)
         return posed, dst, jnp.sum((dst - posed) ** 2, axis=-1)
 
-    def step(_, pose):
-        R, t = pose
-        posed, dst, e2 = matches(R, t)
-        w = prob * jnp.exp(-e2 / (2 * TAU ** 2)) * has_other
-        dR, dt = rigid_fit(posed, dst, w)
-        R_new = jnp.einsum("bpij,bpjk->bpik", dR, R)
-        t_new = jnp.einsum("bpij,bpj->bpi", dR, t) + dt
-        go = moves[..., None]
-        return jnp.where(go[..., None], R_new, R), jnp.where(go, t_new, t)
-
-    def icp(R0, t0):
+    def icp(R0, t0, moving):
+        def step(_, pose):
+            R, t = pose
+            posed, dst, e2 = matches(R, t)
+            w = prob * jnp.exp(-e2 / (2 * TAU ** 2)) * has_other
+            dR, dt = rigid_fit(posed, dst, w)
+            R_new = jnp.einsum("bpij,bpjk->bpik", dR, R)
+            t_new = jnp.einsum("bpij,bpj->bpi", dR, t) + dt
+            go = moving[..., None]
+            return jnp.where(go[..., None], R_new, R), jnp.where(go, t_new, t)
         return jax.lax.fori_loop(0, iters, step, (R0, t0))
 
+    R, t = rot_BxPx3x3, trans_BxPx3
     if starts > 1:
         mu = jnp.sum(prob[..., None] * src, axis=-2) / jnp.maximum(jnp.sum(prob, -1), 1e-12)[..., None]   # B x P x 3
+        turns = jnp.asarray(start_rotations(starts), points_BxPxNx3.dtype)
+        c0 = jnp.mean(points_BxPxNx3, axis=-2, keepdims=True)
+        size = jnp.where(mask, jnp.mean(jnp.sum((points_BxPxNx3 - c0) ** 2, -1), -1), -1.0)   # B x P, pose-free
+        order = jnp.argsort(-size, axis=-1)                                                # largest first
+        for j in range(P):                       # one part at a time, the others where they are
+            one = moves & (jnp.arange(P)[None] == order[:, j:j + 1])                         # B x P
 
-        def run(Q):
-            c = jnp.einsum("bpij,bpj->bpi", rot_BxPx3x3, mu) + trans_BxPx3                  # posed contact centroid
-            R0 = jnp.where(moves[..., None, None], jnp.einsum("ij,bpjk->bpik", Q, rot_BxPx3x3), rot_BxPx3x3)
-            t0 = jnp.where(moves[..., None], c - jnp.einsum("bpij,bpj->bpi", R0, mu), trans_BxPx3)
-            R, t = icp(R0, t0)
-            return R, t, _fit_score(mask, moves, anchor, R, rot_BxPx3x3, prob, matches(R, t)[2], has_other)
+            def run(Q, R=R, t=t, one=one):
+                c = jnp.einsum("bpij,bpj->bpi", R, mu) + t                                   # posed contact centroids
+                R0 = jnp.where(one[..., None, None], jnp.einsum("ij,bpjk->bpik", Q, R), R)
+                t0 = jnp.where(one[..., None], c - jnp.einsum("bpij,bpj->bpi", R0, mu), t)
+                R1, t1 = icp(R0, t0, one)
+                return R1, t1, _fit_score(one, anchor, R1, rot_BxPx3x3, prob, matches(R1, t1)[2], has_other)
 
-        Rs, ts, score = jax.lax.map(run, jnp.asarray(start_rotations(starts), points_BxPxNx3.dtype))  # S x ...
-        best = jnp.argmax(score, axis=0)                                                  # B
-        R = jnp.take_along_axis(Rs, best[None, :, None, None, None], axis=0)[0]
-        t = jnp.take_along_axis(ts, best[None, :, None, None], axis=0)[0]
-    else:
-        R, t = icp(rot_BxPx3x3, trans_BxPx3)
+            Rs, ts, score = jax.lax.map(run, turns)                                         # S x ...
+            best = jnp.argmax(score, axis=0)                                                 # B
+            R = jnp.take_along_axis(Rs, best[None, :, None, None, None], axis=0)[0]
+            t = jnp.take_along_axis(ts, best[None, :, None, None], axis=0)[0]
+    R, t = icp(R, t, moves)
     if consensus:
         refined = jnp.einsum("bpij,bpnj->bpni", R, points_BxPxNx3) + t[:, :, None]
         network = jnp.einsum("bpij,bpnj->bpni", rot_BxPx3x3, points_BxPxNx3) + trans_BxPx3[:, :, None]
@@ -147,16 +154,16 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     return R, t
 
 
-def _fit_score(mask_BxP, moves_BxP, anchor_B, R, rot_net, prob_BxPxk, e2_BxPxk, has_other_BxPx1):
-    """``[B]``: how well refined parts meet, for the search: the share of the contact mass
-    (contact probabilities of the parts that have another part) whose match lies within about
-    ``MATCH``, less ``PRIOR`` per radian that the moving parts' rotations relative to the anchor
+def _fit_score(scored_BxP, anchor_B, R, rot_net, prob_BxPxk, e2_BxPxk, has_other_BxPx1):
+    """``[B]``: how well the ``scored`` parts meet the others, for the search: the share of
+    their contact mass (contact probabilities, parts that have another part) whose match lies
+    within about ``MATCH``, less ``PRIOR`` per radian that their rotations relative to the anchor
     are turned away from the network's (the network's relative pose is evidence too)."""
-    w = prob_BxPxk * has_other_BxPx1
+    w = prob_BxPxk * has_other_BxPx1 * scored_BxP[..., None]
     inlier = jnp.sum(w * jnp.exp(-e2_BxPxk / (2 * MATCH ** 2)), axis=(1, 2)) / jnp.maximum(jnp.sum(w, (1, 2)), 1e-12)
     pick = lambda x: jnp.take_along_axis(x, anchor_B.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)     # B x 1 x ...
     rel = jnp.einsum("bpij,bqkj->bpik", R, pick(R))
     rel_net = jnp.einsum("bpij,bqkj->bpik", rot_net, pick(rot_net))
     turn = g.geodesic_distance(rel, rel_net)                                                 # B x P
-    turn = jnp.sum(turn * moves_BxP, -1) / jnp.maximum(jnp.sum(moves_BxP, -1), 1)
+    turn = jnp.sum(turn * scored_BxP, -1) / jnp.maximum(jnp.sum(scored_BxP, -1), 1)
     return inlier - PRIOR * turn
