@@ -21,7 +21,8 @@ import dataclasses
 
 from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
 
-__all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "RECIPE_LOSS", "PAPER_MODEL", "default", "mating",
+__all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "RECIPE_LOSS", "PAPER_MODEL", "CONTACT_REFINE", "default",
+           "mating", "mating_contact",
            "fracture", "fracture20", "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "ablation_base",
            "get", "from_spec"]
 
@@ -93,6 +94,26 @@ def fracture() -> Config:
     docs/results/shipped/fracture/); its command
     is in jax_assembly/pretrained/fracture/README.md."""
     return _benchmark("fracture", "fracture", 8, 4, 8, RECIPE_MODEL, steps=FRACTURE_STEPS)
+
+
+CONTACT_REFINE = dict(refine_iters=10, refine_fraction=0.3, refine_starts=48)
+"""The inference-time refinement of the contact presets (chosen on mating's validation split,
+docs/research/together.md): 10 rounds of ICP between the top 30 % contact points of every part,
+after a search from 48 turns; training poses the network's own outputs."""
+
+
+def mating_contact() -> Config:
+    """The mating recipe with an MLP contact head (``loss.contact``), warm-started from the shipped
+    ``mating`` model (``train.init_partial``: the head starts fresh), and the contact refinement
+    with its search at inference (:data:`CONTACT_REFINE`).
+
+    Expected: 14000 steps at about 0.33 s per step on 2 cores, about 80 minutes (and the
+    ``mating`` data). The shipped ``mating_contact`` is its last checkpoint: see
+    jax_assembly/pretrained/mating_contact/README.md and docs/research/together.md."""
+    c = _replace(mating(), model=dict(contact_head=True, contact_mlp=64, **CONTACT_REFINE), loss=dict(contact=1.0),
+                 train=dict(steps=14000, lr=3e-4, eval_every=2000, ckpt_every=500, init_from="mating",
+                            init_partial=True))
+    return dataclasses.replace(c, name="mating_contact")
 
 
 def fracture20() -> Config:
@@ -221,7 +242,7 @@ def ablation(base: str | None, which: str) -> Config:
     return dataclasses.replace(_replace(c, model=changes[which]), name=f"{c.name}_{which}")
 
 
-_BASES = {"default": default, "mating": mating, "fracture": fracture, "fracture20": fracture20, "smoke": smoke,
+_BASES = {"default": default, "mating": mating, "mating_contact": mating_contact, "fracture": fracture, "fracture20": fracture20, "smoke": smoke,
           "probe": probe, "mating_paper": mating_paper, "fracture_paper": fracture_paper}
 NAMES = tuple(_BASES)
 

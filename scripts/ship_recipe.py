@@ -1,7 +1,10 @@
 """Ship a recipe run as the package's `mating` or `fracture` checkpoint, with 2 held-out test
 samples per category on which tests/test_pretrained.py checks the model against chance.
 
-    python scripts/ship_recipe.py mating runs/mating_v3 docs/results/mating/mating_v3.test.json "COMMAND"
+    python scripts/ship_recipe.py mating runs/mating_v3 docs/results/mating/mating_v3.test.json "COMMAND" [KEY=VALUE ...]
+
+``KEY=VALUE`` entries change the shipped config (inference options, e.g. the contact refinement
+``model.refine_iters=10``).
 """
 import sys
 
@@ -12,7 +15,7 @@ from jax_assembly.train.data import open_split
 from jax_assembly.train.export import export_checkpoint
 
 
-def main(name, workdir, results_json, command):
+def main(name, workdir, results_json, command, *overrides):
     _, config = load_checkpoint(workdir)
     ds = open_split(config.data, "test", seed=2024, rotation="so3")
     picked, seen = [], {}
@@ -25,7 +28,12 @@ def main(name, workdir, results_json, command):
             "equivariant translation, translation distance loss) at 512 points per part; see docs/model.md "
             "and docs/research/. `samples.npz` holds 2 held-out test "
             "samples per category for the shipped-weights test.")
-    print(export_checkpoint(workdir, name, command, results_json=results_json, note=note, samples=samples))
+    if config.model.contact_head:
+        note += (" It also predicts which points touch another part (an MLP contact head trained by loss.contact) "
+                 "and, at inference, aligns the parts' predicted contact points (the contact refinement, "
+                 "docs/model.md, section \"Parts assembled together\").")
+    print(export_checkpoint(workdir, name, command, results_json=results_json, note=note, samples=samples,
+                            overrides=overrides))
 
 
 if __name__ == "__main__":

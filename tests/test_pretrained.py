@@ -110,6 +110,11 @@ def test_export_writes_a_loadable_checkpoint_with_its_reference(tmp_path):
     R, t = ja.assemble(params, new["points"], new["mask"], config)
     _assert_same_outputs((R, t), (new["rot"], new["trans"]), new["points"], new["mask"])
     _assert_same_outputs((new["rot"], new["trans"]), (old["rot"], old["trans"]), new["points"], new["mask"])
+    # overrides change the shipped config, not the parameters
+    dest = export_checkpoint("mating", "other", "cmd", root=str(tmp_path), overrides=["data.eval_batch_size=3"])
+    params2, config2 = ja.load_checkpoint(dest + "/checkpoint")
+    assert config2.data.eval_batch_size == 3 and config2.model == shipped_config.model
+    chex.assert_trees_all_equal(params2, shipped)
 
 
 def test_export_samples_redraws_the_stored_samples_and_keeps_the_checkpoint(tmp_path):

@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 
 from .. import pretrained
+from ..config import override
 from ..batch import BATCH_KEYS
 from ..model import assemble
 from .checkpoint import load_checkpoint, resolve_checkpoint_dir, save_params
@@ -21,7 +22,8 @@ SAMPLE_KEYS = BATCH_KEYS + ("category", "sample_id")
 
 
 def export_checkpoint(workdir: str, name: str, command: str, results_json: str | None = None,
-                      note: str = "", root: str | None = None, samples: dict | None = None) -> str:
+                      note: str = "", root: str | None = None, samples: dict | None = None,
+                      overrides=()) -> str:
     """Ship a trained run as ``jax_assembly/pretrained/<name>/``: inference parameters
     (encoder, correlation, pose head; no decoder or discriminator), the config, a README
     with the command and the evaluation table, and ``reference.npz`` (a fixed input and
@@ -30,8 +32,12 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     of held-out objects (:data:`SAMPLE_KEYS`, e.g. from :func:`pick_samples`) stored as
     ``samples.npz``, on which the shipped-weights tests check the model against chance and
     its equivariance. ``reference.npz`` holds the outputs of the parameters as written and
-    read back, not of those in memory."""
+    read back, not of those in memory. ``overrides``: ``key=value`` strings applied to the
+    shipped config (inference options such as ``model.refine_iters=10``; the parameters must
+    still fit it)."""
     params, config = load_checkpoint(workdir)
+    if overrides:
+        config = override(config, list(overrides))
     step = os.path.basename(resolve_checkpoint_dir(workdir))
     keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
     dest = os.path.join(root or os.path.dirname(os.path.abspath(pretrained.__file__)), name)
