@@ -45,7 +45,7 @@ from jax_assembly import graph
 from jax_assembly.pretrained import pretrained_path
 from jax_assembly.testing import FLOAT32_EPS as EPS, float32_atol
 
-NAMES = ("mating", "fracture")
+NAMES = ("mating", "fracture", "mating_contact")
 DEPTH = 8  # centring, covariance and eigh, two edge convolutions, the point layer, pooling, read-out, the SVD head
 
 

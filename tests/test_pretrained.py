@@ -246,3 +246,32 @@ def test_shipped_fracture_model_is_better_than_chance_on_held_out_samples():
     chance_gd = min(base["identity"]["gd"], base["random"]["gd"])
     assert m["gd"] < (1 - FRACTURE_GD_MARGIN) * chance_gd, (m, base)
     assert m["rmse_t"] < (1 - FRACTURE_TRANS_MARGIN) * base["centre"]["rmse_t"], (m, base)
+
+
+def test_shipped_contact_model_assembles_parts_relative_to_each_other():
+    """``mating_contact`` on its 28 stored test-split samples: in its shipped config (the contact
+    refinement with its search) the smaller part lands right relative to the largest (anchored
+    PA*) clearly more often than from the same network's own poses, and the network itself is as
+    far from chance as ``mating``. (Test split: PA* 55.3 % against 34.5 %.)"""
+    import dataclasses
+
+    from jax_assembly import metrics
+    s, m, base = _score_shipped("mating_contact")
+    chance_gd = min(base["identity"]["gd"], base["random"]["gd"])
+    assert m["gd"] < (1 - GD_MARGIN) * chance_gd, (m, base)
+    params, config = ja.load_checkpoint("mating_contact")
+    assert config.model.refine_iters > 0 and config.model.refine_starts > 1
+    plain = dataclasses.replace(config, model=dataclasses.replace(config.model, refine_iters=0))
+    pts, mask = s["points"], s["mask"]
+    anchor = metrics.anchor_index(pts, mask)
+
+    def anchored_pa(cfg):
+        R, t = ja.assemble(params, pts, mask, cfg)
+        Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
+        ok = np.asarray(metrics.part_correct(pts, Ra, ta, s["rot"], s["trans"]))
+        scored = np.asarray(mask).copy()
+        scored[np.arange(len(scored)), np.asarray(anchor)] = False
+        return float(ok[scored].mean())
+
+    refined, own = anchored_pa(config), anchored_pa(plain)
+    assert refined >= own + 0.1, (refined, own)
