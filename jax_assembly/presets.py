@@ -107,9 +107,11 @@ def mating_contact() -> Config:
     ``mating`` model (``train.init_partial``: the head starts fresh), and the contact refinement
     with its search at inference (:data:`CONTACT_REFINE`).
 
-    Expected: 14000 steps at about 0.33 s per step on 2 cores, about 80 minutes (and the
-    ``mating`` data). The shipped ``mating_contact`` is its last checkpoint: see
-    jax_assembly/pretrained/mating_contact/README.md and docs/research/together.md."""
+    Expected: 14000 steps at about 0.34 s per step on 2 cores, about 80-93 minutes (and the
+    ``mating`` data). The shipped ``mating_contact`` is its last checkpoint (trained with the same
+    settings given as ``--set``): generator 1.3's test split PA 21.70 %, PA* 55.26 % (the network's
+    own poses: 21.25 / 34.45 %); docs/results/together/bench/mating_contact_search48.test.json,
+    jax_assembly/pretrained/mating_contact/README.md, docs/research/together.md."""
     c = _replace(mating(), model=dict(contact_head=True, contact_mlp=64, **CONTACT_REFINE), loss=dict(contact=1.0),
                  train=dict(steps=14000, lr=3e-4, eval_every=2000, ckpt_every=500, init_from="mating",
                             init_partial=True))
