@@ -310,12 +310,18 @@ def masked_mean(x, mask=None, axis=None):
     return xp.sum(x * m, axis=axis) / xp.maximum(xp.sum(m, axis=axis), 1.0)
 
 
-def largest_part(points_BxPxNx3, mask_BxP):
-    """Index ``[B]`` of every object's largest valid part: the largest RMS radius of its points
-    about their centroid (independent of the part's pose)."""
+def part_sizes(points_BxPxNx3, mask_BxP):
+    """``[B, P]``: every valid part's mean squared radius about its centroid (independent of its
+    pose); -1 for padded slots."""
     c = jnp.mean(points_BxPxNx3, axis=-2, keepdims=True)
     r2 = jnp.mean(jnp.sum((points_BxPxNx3 - c) ** 2, axis=-1), axis=-1)            # B x P
-    return jnp.argmax(jnp.where(mask_BxP, r2, -1.0), axis=-1)
+    return jnp.where(mask_BxP, r2, -1.0)
+
+
+def largest_part(points_BxPxNx3, mask_BxP):
+    """Index ``[B]`` of every object's largest valid part: the largest RMS radius of its points
+    about their centroid (independent of the part's pose; :func:`part_sizes`)."""
+    return jnp.argmax(part_sizes(points_BxPxNx3, mask_BxP), axis=-1)
 
 
 def pairwise_sq_dists(a_xNx3, b_xMx3):

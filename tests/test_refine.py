@@ -104,21 +104,28 @@ def _wavy_halves(n_obj, N, seed):
     return {"points": pts, "mask": np.ones((n_obj, 2), bool), "rot": rot, "trans": trans}
 
 
+def _halves_with_true_contacts(n_obj, N, seed, noise_key):
+    """:func:`_wavy_halves` with their ground-truth contact points as logits (+-4, a little
+    noise so the top-k order is defined) and the mask of the parts that move (all but the anchor)."""
+    b = _wavy_halves(n_obj, N=N, seed=seed)
+    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
+    Rg, tg = jnp.asarray(b["rot"]), jnp.asarray(b["trans"])
+    labels = losses.contact_labels(g.apply_pose(Rg, tg, pts), mask, 0.04)
+    logits = jnp.where(labels, 4.0, -4.0) + 0.01 * jax.random.normal(jax.random.PRNGKey(noise_key), labels.shape)
+    anchor = np.asarray(metrics.anchor_index(pts, mask))
+    moved = np.asarray(mask).copy()
+    moved[np.arange(len(anchor)), anchor] = False
+    return b, pts, mask, Rg, logits, moved
+
+
 def test_icp_on_the_true_contact_points_puts_perturbed_parts_back():
     """Two halves of a box cut by a wavy surface; the true contact points as logits; the
     non-anchor half turned by 20 degrees about a uniformly random axis: the refinement brings it
     back (rotation error down by more than half), and the anchor does not move."""
-    b = _wavy_halves(8, N=240, seed=1)
-    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
-    Rg, tg = jnp.asarray(b["rot"]), jnp.asarray(b["trans"])
-    labels = losses.contact_labels(g.apply_pose(Rg, tg, pts), mask, 0.04)
-    logits = jnp.where(labels, 4.0, -4.0) + 0.01 * jax.random.normal(jax.random.PRNGKey(0), labels.shape)
+    b, pts, mask, Rg, logits, moved = _halves_with_true_contacts(8, 240, seed=1, noise_key=0)
     Rp, tp = _perturbed(b, 20.0, seed=2)
     Rr, tr = jax.jit(refine_poses, static_argnames=("iters", "fraction"))(
         pts, mask, Rp, tp, logits, iters=15, fraction=0.3)
-    anchor = np.asarray(metrics.anchor_index(pts, mask))
-    moved = np.asarray(mask).copy()
-    moved[np.arange(len(anchor)), anchor] = False
     err0 = np.asarray(g.geodesic_distance(Rp, Rg))[moved]
     err1 = np.asarray(g.geodesic_distance(Rr, Rg))[moved]
     assert np.median(err0) == pytest.approx(np.deg2rad(20.0), abs=1e-3)
@@ -147,16 +154,9 @@ def test_search_brings_back_parts_turned_beyond_the_basin_of_plain_icp():
     refinement at most a quarter. (What it leaves are folds: the half turned by a half turn
     onto the anchor's side meets the wavy cut nearly as well, which contact points alone cannot
     tell apart.)"""
-    b = _wavy_halves(8, N=240, seed=7)
-    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
-    Rg, tg = jnp.asarray(b["rot"]), jnp.asarray(b["trans"])
-    labels = losses.contact_labels(g.apply_pose(Rg, tg, pts), mask, 0.04)
-    logits = jnp.where(labels, 4.0, -4.0) + 0.01 * jax.random.normal(jax.random.PRNGKey(1), labels.shape)
+    b, pts, mask, Rg, logits, moved = _halves_with_true_contacts(8, 240, seed=7, noise_key=1)
     Rp, tp = _perturbed(b, 120.0, seed=8)
     run = jax.jit(refine_poses, static_argnames=("iters", "fraction", "starts"))
-    anchor = np.asarray(metrics.anchor_index(pts, mask))
-    moved = np.asarray(mask).copy()
-    moved[np.arange(len(anchor)), anchor] = False
     err = {}
     for starts in (0, 32):
         R, _ = run(pts, mask, Rp, tp, logits, iters=15, fraction=0.3, starts=starts)

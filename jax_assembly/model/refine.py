@@ -125,13 +125,13 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     if starts > 1:
         mu = jnp.sum(prob[..., None] * src, axis=-2) / jnp.maximum(jnp.sum(prob, -1), 1e-12)[..., None]   # B x P x 3
         turns = jnp.asarray(start_rotations(starts), points_BxPxNx3.dtype)
-        c0 = jnp.mean(points_BxPxNx3, axis=-2, keepdims=True)
-        size = jnp.where(mask, jnp.mean(jnp.sum((points_BxPxNx3 - c0) ** 2, -1), -1), -1.0)   # B x P, pose-free
-        order = jnp.argsort(-size, axis=-1)                                                # largest first
-        for j in range(P):                       # one part at a time, the others where they are
-            one = moves & (jnp.arange(P)[None] == order[:, j:j + 1])                         # B x P
+        order = jnp.argsort(-g.part_sizes(points_BxPxNx3, mask), axis=-1)                  # B x P, largest first
 
-            def run(Q, R=R, t=t, one=one):
+        def search_part(j, pose):               # one part at a time, the others where they are
+            R, t = pose
+            one = moves & (jnp.arange(P)[None] == order[:, j][:, None])                      # B x P
+
+            def run(Q):
                 c = jnp.einsum("bpij,bpj->bpi", R, mu) + t                                   # posed contact centroids
                 R0 = jnp.where(one[..., None, None], jnp.einsum("ij,bpjk->bpik", Q, R), R)
                 t0 = jnp.where(one[..., None], c - jnp.einsum("bpij,bpj->bpi", R0, mu), t)
@@ -140,8 +140,10 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
 
             Rs, ts, score = jax.lax.map(run, turns)                                         # S x ...
             best = jnp.argmax(score, axis=0)                                                 # B
-            R = jnp.take_along_axis(Rs, best[None, :, None, None, None], axis=0)[0]
-            t = jnp.take_along_axis(ts, best[None, :, None, None], axis=0)[0]
+            return (jnp.take_along_axis(Rs, best[None, :, None, None, None], axis=0)[0],
+                    jnp.take_along_axis(ts, best[None, :, None, None], axis=0)[0])
+
+        R, t = jax.lax.fori_loop(0, P, search_part, (R, t))
     R, t = icp(R, t, moves)
     if consensus:
         refined = jnp.einsum("bpij,bpnj->bpni", R, points_BxPxNx3) + t[:, :, None]
