@@ -51,6 +51,10 @@ class ModelConfig:
                                      # it onto the network's (every part votes for the absolute pose)
     refine_starts: int = 0           # refinement: >1 searches, the ICP run from this many turns of the moving parts
                                      # (the network's pose first) and the best-meeting result kept
+    object_pose: bool = False        # at inference, a second stage poses the union of the parts as the first placed
+                                     # them (a model trained with data.whole_object, joined by
+                                     # jax_assembly.train.attach_object_pose): the assembly's orientation comes
+                                     # from the whole object, not its largest part
     part_context: int = 0            # fa encoder: >0 lets the parts see each other: invariant attention across the
                                      # parts of an object (this many channels) scales and shifts every part's
                                      # pooled branch features (jax_assembly.model.context); 0 = parts posed alone
@@ -111,6 +115,9 @@ class DataConfig:
     batch_size: int = 16
     eval_batch_size: int = 16
     layout: str = "auto"             # "auto" | "breaking_bad" | "nsm" | "folder"
+    whole_object: bool = False       # every sample is its assembled object as one part of num_points points
+                                     # (num_points // pieces per piece): trains the object-pose stage
+                                     # (model.object_pose); see jax_assembly.data.AssemblyDataset
 
     @property
     def subset_name(self) -> str:

@@ -22,7 +22,7 @@ import dataclasses
 from .config import Config, DataConfig, LossConfig, ModelConfig, TrainConfig
 
 __all__ = ["NAMES", "default_config", "ABLATIONS", "RECIPE_MODEL", "RECIPE_LOSS", "PAPER_MODEL", "CONTACT_REFINE", "default",
-           "mating", "mating_contact",
+           "mating", "mating_contact", "mating_object",
            "fracture", "fracture20", "mating_paper", "fracture_paper", "smoke", "probe", "ablation", "ablation_base",
            "get", "from_spec"]
 
@@ -116,6 +116,24 @@ def mating_contact() -> Config:
                  train=dict(steps=14000, lr=3e-4, eval_every=2000, ckpt_every=500, init_from="mating",
                             init_partial=True))
     return dataclasses.replace(c, name="mating_contact")
+
+
+OBJECT_STEPS = 10000
+
+
+def mating_object() -> Config:
+    """The object-pose stage of mating (``model.object_pose``): the recipe trained on whole
+    assembled objects (``data.whole_object``: one part of 1024 points, 512 per piece, as the
+    two posed pieces give it), warm-started from the shipped ``mating`` model. At inference it
+    poses the union of the parts as a first stage placed them (the contact refinement of
+    ``mating_contact``), so the assembly's orientation comes from the whole object instead of
+    its largest part; ``scripts/attach_object_pose.py`` joins the two into one checkpoint.
+
+    Expected: 10000 steps (batch 8 objects) on 2 cores, about an hour; results in
+    docs/research/together.md ("A pose for the assembled object")."""
+    c = _replace(mating(), data=dict(whole_object=True, num_points=1024),
+                 train=dict(steps=OBJECT_STEPS, lr=3e-4, eval_every=2000, ckpt_every=500, init_from="mating"))
+    return dataclasses.replace(c, name="mating_object")
 
 
 def fracture20() -> Config:
@@ -244,7 +262,7 @@ def ablation(base: str | None, which: str) -> Config:
     return dataclasses.replace(_replace(c, model=changes[which]), name=f"{c.name}_{which}")
 
 
-_BASES = {"default": default, "mating": mating, "mating_contact": mating_contact, "fracture": fracture, "fracture20": fracture20, "smoke": smoke,
+_BASES = {"default": default, "mating": mating, "mating_contact": mating_contact, "mating_object": mating_object, "fracture": fracture, "fracture20": fracture20, "smoke": smoke,
           "probe": probe, "mating_paper": mating_paper, "fracture_paper": fracture_paper}
 NAMES = tuple(_BASES)
 

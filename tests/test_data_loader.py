@@ -88,6 +88,36 @@ def test_gt_pose_reassembles_parts_onto_the_cube(bb):
         np.testing.assert_allclose(s["trans"][:n], s["canonical"][:n].mean(1), atol=1e-5)
 
 
+def test_whole_object_samples_are_the_union_of_the_pieces(bb):
+    """``whole_object``: one part per sample, ``num_points // n`` points from each of the n pieces
+    (the remainder to the first ones), centred and turned as one; the GT pose puts the points back
+    on the cube's surface, and the part-count filter still counts the pieces."""
+    ds = L.load_breaking_bad(bb, "everyday", "train", num_points=70, max_parts=8, seed=1, whole_object=True)
+    assert len(ds) == 5
+    for i in range(len(ds)):
+        s = ds.sample(i, epoch=1, with_canonical=True)
+        assert s["points"].shape == (1, 70, 3) and s["mask"].tolist() == [True] and s["num_parts"] == 1
+        y = s["points"][0] @ s["rot"][0].T + s["trans"][0]
+        np.testing.assert_allclose(y, s["canonical"][0], atol=1e-5)
+        np.testing.assert_allclose(s["points"][0].mean(0), 0.0, atol=1e-5)
+        np.testing.assert_allclose(np.linalg.det(s["rot"][0]), 1.0, atol=1e-5)
+        assert abs(np.abs(y).max() - 0.5) < 1e-5                # on the unit cube's surface
+        # the pieces of cube_0/fractured_0 are octants: 70 // 8 = 8 points each, 6 get one more
+        # (the points come piece by piece, in the order of the piece files)
+        if ds.records[i].sample_id.endswith("cube_0/fractured_0"):
+            cells = [((x, y_, z), (x + 0.5, y_ + 0.5, z + 0.5)) for x in (-0.5, 0) for y_ in (-0.5, 0) for z in (-0.5, 0)]
+            start = 0
+            for k, (lo, hi) in zip([9] * 6 + [8] * 2, cells):
+                seg = y[start:start + k]
+                assert np.all(seg >= np.array(lo) - 1e-5) and np.all(seg <= np.array(hi) + 1e-5)
+                start += k
+    filtered = L.load_breaking_bad(bb, "everyday", "train", min_parts=3, max_parts=4, whole_object=True)
+    assert [r.sample_id for r in filtered.records] == ["everyday/Box/cube_0/mode_0"]
+    assert filtered.sample(0)["points"].shape == (1, 512, 3)
+    with pytest.raises(ValueError, match="num_points >= max_parts"):
+        L.load_breaking_bad(bb, "everyday", "train", num_points=4, max_parts=8, whole_object=True)
+
+
 def test_sampling_is_area_weighted():
     # a 1 x 1 x 0.01 slab: the two big faces hold ~99.6 % of the area
     mesh = trimesh.creation.box(extents=(1.0, 1.0, 0.01))

@@ -182,11 +182,12 @@ def _centre(s, R):
     return -np.einsum("bpij,bpj->bpi", np.asarray(R, np.float64), s["points"].mean(2))
 
 
-def _score_shipped(name, random_draws=8):
+def _score_shipped(name, random_draws=8, poses=None):
     """The shipped model's scores on its stored test-split samples (2 per category, objects
     never trained on), and the baselines' on the same samples: every part unturned
     (``identity``), turned by Haar-random rotations (``random``, the mean of
-    ``random_draws`` draws), and the model's rotations with every part at the centre (``centre``)."""
+    ``random_draws`` draws), and the model's rotations with every part at the centre (``centre``).
+    ``poses``: a list that receives the model's ``(R, t)``."""
     from scipy.spatial.transform import Rotation
     params, config = ja.load_checkpoint(name)
     s = dict(np.load(os.path.join(os.path.dirname(pretrained_path(name)), "samples.npz")))
@@ -197,6 +198,8 @@ def _score_shipped(name, random_draws=8):
     shapes = {i.rsplit("/", 1)[0] for i in s["sample_id"].tolist()}
     assert len(set(s["sample_id"].tolist())) == 28 and shapes <= test_shapes and not shapes & other_shapes, shapes
     R, t = ja.assemble(params, s["points"], s["mask"], config)
+    if poses is not None:
+        poses.append((R, t))
     eye = np.broadcast_to(np.eye(3, dtype=np.float32), s["rot"].shape)
     B, P = s["mask"].shape
     rng = np.random.default_rng(0)
@@ -256,7 +259,8 @@ def test_shipped_contact_model_assembles_parts_relative_to_each_other():
     import dataclasses
 
     from jax_assembly import metrics
-    s, m, base = _score_shipped("mating_contact")
+    poses = []
+    s, m, base = _score_shipped("mating_contact", poses=poses)
     chance_gd = min(base["identity"]["gd"], base["random"]["gd"])
     assert m["gd"] < (1 - GD_MARGIN) * chance_gd, (m, base)
     params, config = ja.load_checkpoint("mating_contact")
@@ -265,13 +269,12 @@ def test_shipped_contact_model_assembles_parts_relative_to_each_other():
     pts, mask = s["points"], s["mask"]
     anchor = metrics.anchor_index(pts, mask)
 
-    def anchored_pa(cfg):
-        R, t = ja.assemble(params, pts, mask, cfg)
+    def anchored_pa(R, t):
         Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
         ok = np.asarray(metrics.part_correct(pts, Ra, ta, s["rot"], s["trans"]))
         scored = np.asarray(mask).copy()
         scored[np.arange(len(scored)), np.asarray(anchor)] = False
         return float(ok[scored].mean())
 
-    refined, own = anchored_pa(config), anchored_pa(plain)
+    refined, own = anchored_pa(*poses[0]), anchored_pa(*ja.assemble(params, pts, mask, plain))
     assert refined >= own + 0.1, (refined, own)

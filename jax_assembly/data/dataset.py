@@ -135,6 +135,12 @@ class AssemblyDataset:
       limit: keep only the first ``limit`` shapes (groups) in a fixed category-balanced order.
       strict: raise :class:`DataError` subclasses instead of skipping bad samples.
       check_manifold: reject meshes with non-manifold edges.
+      whole_object: every sample is its assembled object as one part (``P = 1``): the union
+        of its pieces' surface samples, ``num_points // n`` per piece (the first
+        ``num_points % n`` pieces one more), so the density matches the pieces posed
+        together at ``num_points // n`` points each; ground truth is the whole object's pose.
+        The part-count filter still counts the pieces. This trains the object-pose stage
+        (``model.object_pose``, :mod:`jax_assembly.model.core`).
       skipped: a :class:`SkipSummary` already holding layout-level problems.
       name: used in messages.
     All meshes are read and validated here, once.
@@ -142,7 +148,8 @@ class AssemblyDataset:
 
     def __init__(self, records, *, num_points: int = 512, min_parts: int = 2, max_parts: int = 8,
                  rotation: str = "so3", seed: int = 0, limit: int | None = None, strict: bool = False,
-                 check_manifold: bool = True, skipped: SkipSummary | None = None, name: str = "dataset"):
+                 check_manifold: bool = True, skipped: SkipSummary | None = None, name: str = "dataset",
+                 whole_object: bool = False):
         if rotation not in ROTATION_MODES:
             raise ValueError(f"unknown rotation mode {rotation!r}; choose from {', '.join(ROTATION_MODES)}")
         if seed < 0:
@@ -151,6 +158,10 @@ class AssemblyDataset:
             raise ValueError(f"need 1 <= min_parts <= max_parts, got {min_parts}, {max_parts}")
         self.num_points, self.min_parts, self.max_parts = int(num_points), int(min_parts), int(max_parts)
         self.rotation, self.seed, self.strict, self.name = rotation, int(seed), strict, name
+        self.whole_object = bool(whole_object)
+        if self.whole_object and self.num_points < self.max_parts:
+            raise ValueError(f"whole_object needs num_points >= max_parts (a point per piece), got "
+                             f"{self.num_points} < {self.max_parts}")
         self.skipped = skipped if skipped is not None else SkipSummary()
         self.records: list[SampleRecord] = []
         self._surfaces: list[list[_Surface]] = []
@@ -194,6 +205,8 @@ class AssemblyDataset:
         With ``with_canonical`` also ``canonical``: float32 [P, N, 3], the sampled points in
         the assembled frame (``points @ rot.T + trans`` for real parts).
         """
+        if self.whole_object:
+            return self._sample_whole(index, epoch, with_canonical)
         rec, surfaces = self.records[index], self._surfaces[index]
         rng = np.random.default_rng([self.seed, epoch, index, 1])
         P, N, n = self.max_parts, self.num_points, len(surfaces)
@@ -214,6 +227,22 @@ class AssemblyDataset:
                "category": rec.category, "sample_id": rec.sample_id}
         if with_canonical:
             out["canonical"] = canonical
+        return out
+
+    def _sample_whole(self, index: int, epoch: int, with_canonical: bool) -> dict:
+        """:meth:`sample` with ``whole_object``: one part, the union of the pieces."""
+        rec, surfaces = self.records[index], self._surfaces[index]
+        rng = np.random.default_rng([self.seed, epoch, index, 3])
+        n, N = len(surfaces), self.num_points
+        counts = np.full(n, N // n) + (np.arange(n) < N % n)
+        y = np.concatenate([surfaces[i].sample(int(k), rng) for i, k in enumerate(counts)])
+        Q = random_rotations(rng, 1, self.rotation)[0]
+        c = y.mean(axis=0)
+        out = {"points": ((y - c) @ Q.T).astype(np.float32)[None], "mask": np.ones(1, bool),
+               "rot": Q.T.astype(np.float32)[None], "trans": c.astype(np.float32)[None], "num_parts": np.int32(1),
+               "category": rec.category, "sample_id": rec.sample_id}
+        if with_canonical:
+            out["canonical"] = y.astype(np.float32)[None]
         return out
 
     def batch(self, indices, epoch: int = 0) -> dict:

@@ -1,6 +1,7 @@
 """The assembly network end to end, and the public ``init_params`` / ``assemble``."""
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -15,7 +16,7 @@ from .encoder import encoder_apply, encoder_init, fa_combine, fa_encoder_branche
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
 from .refine import refine_poses
 
-__all__ = ["model_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
+__all__ = ["model_config", "object_stage_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
            "discriminate", "count_params", "validate_inputs"]
 
 _TE_FRAMES = ("input", "assembled")
@@ -29,6 +30,19 @@ def model_config(config) -> ModelConfig:
     if isinstance(config, ModelConfig):
         return config
     raise TypeError(f"expected jax_assembly Config or ModelConfig, got {type(config).__name__}")
+
+
+_STAGE_ONLY = ("contact_head", "contact_mlp", "contact_pool", "refine_iters", "refine_fraction", "refine_consensus",
+               "refine_starts", "object_pose")
+
+
+def object_stage_config(config) -> ModelConfig:
+    """The model of the object-pose stage of ``model.object_pose``: the same architecture with
+    the first stage's own options (contact head, refinement, the object stage itself) at their
+    defaults. Training it: the same model config with ``data.whole_object``."""
+    cfg = model_config(config)
+    defaults = ModelConfig()
+    return dataclasses.replace(cfg, **{k: getattr(defaults, k) for k in _STAGE_ONLY})
 
 
 def init_params(key, config):
@@ -88,6 +102,8 @@ def init_params(key, config):
                           "film": film_init(ks[6], cfg.part_context, g)}
     if cfg.corr:
         gen["g_proj"] = g_proj_init(ks[1], f)
+    if cfg.object_pose:
+        gen["object"] = init_params(jax.random.fold_in(key, 1), object_stage_config(cfg))["gen"]
     if cfg.recon:
         gen["decoder"] = Decoder(tuple(cfg.recon_widths), cfg.recon_points).init(ks[3], jnp.zeros((f, 3)))["params"]
     disc = {}
@@ -179,7 +195,9 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
 
     With ``model.refine_iters`` (and ``refine``, which training turns off) the poses are then
     refined by aligning the parts' predicted contact points (:mod:`jax_assembly.model.refine`);
-    the network's own poses are also returned as ``rot_net`` / ``trans_net``.
+    the network's own poses are also returned as ``rot_net`` / ``trans_net``. With
+    ``model.object_pose`` (and ``refine``) the assembly is then moved as one by the object
+    stage (:func:`object_pose`); the poses before it are ``rot_parts`` / ``trans_parts``.
     """
     cfg = model_config(config)
     validate_inputs(parts_BxPxNx3, mask_BxP)
@@ -217,7 +235,39 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
         extra.update(rot_net=R, trans_net=trans)
         R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
                                 cfg.refine_fraction, cfg.refine_consensus, cfg.refine_starts)
+    if cfg.object_pose and refine:
+        extra.update(rot_parts=R, trans_parts=trans)
+        R, trans = object_pose(gen["object"], parts_BxPxNx3, mask, R, trans, cfg)
     return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
+
+
+def object_pose(object_gen, parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, config):
+    """The object-pose stage: the parts posed by ``(R, trans)`` form one cloud of ``P * N``
+    points (a padded slot repeats a real part's posed points, round robin over the real
+    parts), which the object model (``object_gen``, of :func:`object_stage_config`) poses as
+    a single part; that pose ``(S, u)`` moves the whole assembly: ``(S R_i, S t_i + u)``.
+
+    So the parts keep their relative poses and the object's orientation is read from all of
+    them. The union is invariant to how the input parts were turned whenever the first
+    stage's poses are, and the object model is equivariant, so the contract holds. Two-part
+    objects with no padding give exactly the cloud the object model was trained on
+    (``data.whole_object``: ``N`` points per piece); with padding the repeated parts make it
+    denser than in training.
+    """
+    cfg = object_stage_config(config)
+    B, P, N = parts_BxPxNx3.shape[:3]
+    posed = jnp.einsum("bpij,bpnj->bpni", R_BxPx3x3, parts_BxPxNx3) + trans_BxPx3[:, :, None]
+    mask = mask_BxP.astype(bool)
+    # slot p takes the points of real slot order[p mod n] (order: the real slots first)
+    order = jnp.argsort(~mask, axis=1, stable=True)
+    n = jnp.maximum(jnp.sum(mask, axis=1, keepdims=True), 1)
+    src = jnp.where(mask, jnp.arange(P)[None], jnp.take_along_axis(order, jnp.arange(P)[None] % n, axis=1))
+    union = jnp.take_along_axis(posed, src[:, :, None, None], axis=1).reshape(B, 1, P * N, 3)
+    out = forward({"gen": object_gen}, union, jnp.ones((B, 1), bool), cfg, refine=False)
+    S, u = out["rot"][:, 0], out["trans"][:, 0]
+    R = jnp.einsum("bij,bpjk->bpik", S, R_BxPx3x3)
+    trans = jnp.einsum("bij,bpj->bpi", S, trans_BxPx3) + u[:, None]
+    return _mask_poses(R, trans, mask)
 
 
 def _encode_staged(gen, centred_BxPxNx3, mask_BxP, cfg):

@@ -53,7 +53,7 @@ def open_split(dcfg: DataConfig, split: str, *, seed: int = 0, rotation: str | N
     return open_dataset(
         dcfg.root, subset=dcfg.subset_name, split=split, layout=dcfg.layout,
         num_points=dcfg.num_points, min_parts=dcfg.min_parts, max_parts=dcfg.max_parts,
-        rotation=rotation or dcfg.rotation, seed=seed, limit=limit or None)
+        rotation=rotation or dcfg.rotation, seed=seed, limit=limit or None, whole_object=dcfg.whole_object)
 
 
 class DatasetBatchSource:

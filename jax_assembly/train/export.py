@@ -14,7 +14,7 @@ from ..model import assemble
 from .checkpoint import load_checkpoint, resolve_checkpoint_dir, save_params
 from .evaluate import TABLE_COLUMNS
 
-__all__ = ["export_checkpoint", "export_samples", "pick_samples", "SAMPLE_KEYS"]
+__all__ = ["export_checkpoint", "attach_object_pose", "export_samples", "pick_samples", "SAMPLE_KEYS"]
 
 SAMPLE_KEYS = BATCH_KEYS + ("category", "sample_id")
 """What ``samples.npz`` holds: the batch arrays, each object's category and its sample id
@@ -39,7 +39,7 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     if overrides:
         config = override(config, list(overrides))
     step = os.path.basename(resolve_checkpoint_dir(workdir))
-    keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
+    keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head", "object")}
     dest = os.path.join(root or os.path.dirname(os.path.abspath(pretrained.__file__)), name)
     if os.path.exists(dest):
         shutil.rmtree(dest)
@@ -68,6 +68,36 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
         lines += [row(c, v) for c, v in res["per_category"].items()]
     with open(os.path.join(dest, "README.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
+    return dest
+
+
+def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=()) -> str:
+    """Join a first-stage checkpoint (``parts_path``: a run, step or shipped name) and an
+    object-pose model (``object_path``: trained with ``data.whole_object``) into one
+    inference checkpoint at ``dest`` with ``model.object_pose=True`` (and ``overrides``,
+    ``key=value`` strings), readable by :func:`~jax_assembly.train.load_checkpoint`,
+    ``bin/eval --workdir`` and :func:`export_checkpoint`. The two models must share their
+    architecture (:func:`~jax_assembly.model.object_stage_config`); returns ``dest``."""
+    import dataclasses
+
+    from ..model import object_stage_config
+
+    params, config = load_checkpoint(parts_path)
+    obj_params, obj_config = load_checkpoint(object_path)
+    if not obj_config.data.whole_object:
+        raise ValueError(f"{object_path} was not trained on whole objects (data.whole_object=False): "
+                         "train the object stage with e.g. bin/train --config mating_object")
+    want, got = object_stage_config(config), object_stage_config(obj_config)
+    if want != got:
+        diff = [f.name for f in dataclasses.fields(want) if getattr(want, f.name) != getattr(got, f.name)]
+        raise ValueError(f"the object model's architecture differs from the first stage's in model."
+                         f"{', model.'.join(diff)}: train it from the same model config")
+    config = dataclasses.replace(config, model=dataclasses.replace(config.model, object_pose=True))
+    if overrides:
+        config = override(config, list(overrides))
+    keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
+    keep["object"] = {k: v for k, v in obj_params["gen"].items() if k in ("encoder", "g_proj", "head")}
+    save_params(os.path.abspath(dest), {"gen": keep}, config)
     return dest
 
 
