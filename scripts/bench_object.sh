@@ -2,11 +2,11 @@
 # Benchmark rows of docs/research/together.md ("A pose for the assembled object"): the shipped
 # mating_contact (first stage: network, contact refinement and its search) with an object-pose
 # model (trained with --config mating_object) attached, on the test split: bin/eval's table and
-# PA up to the indistinguishable turns (scripts/pa_sym.py); the first stage without the
-# refinement too.
+# PA up to the indistinguishable turns (scripts/pa_sym.py); the training split (fit against
+# transfer).
 #   scripts/bench_object.sh OBJECT_CKPT [PARTS]   (OBJECT_CKPT: e.g. runs/mating_object/checkpoints;
 #                                                  PARTS: the first stage, default mating_contact)
-# Results: docs/results/together/object/<name>.{test.json,pa_sym.test.json}
+# Results: docs/results/together/object/<PARTS>_object.{test,train,pa_sym.test}.json
 set -e
 obj=$1
 parts=${2:-mating_contact}
@@ -14,10 +14,7 @@ out=docs/results/together/object
 joined=runs/${parts}_with_object   # a relative path: the results JSON name it
 mkdir -p "$out"
 python scripts/attach_object_pose.py "$parts" "$obj" "$joined"
-for v in "object:" "network_object:model.refine_iters=0"; do
-  tag=${v%%:*}; read -ra kv <<< "${v#*:}"; sets=()
-  for a in "${kv[@]}"; do sets+=(--set "$a"); done
-  bin/eval --workdir "$joined" --split test "${sets[@]}" --out "$out/${parts}_$tag.test.json"
-  python scripts/pa_sym.py "$joined" test "$out/${parts}_$tag.pa_sym.test.json" "${kv[@]}"
-done
+bin/eval --workdir "$joined" --split test --out "$out/${parts}_object.test.json"
+python scripts/pa_sym.py "$joined" test "$out/${parts}_object.pa_sym.test.json"
+bin/eval --workdir "$joined" --split train --out "$out/${parts}_object.train.json"
 cp runs/mating_object/metrics.jsonl "$out/mating_object.metrics.jsonl" 2>/dev/null || true

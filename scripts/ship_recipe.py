@@ -32,6 +32,11 @@ def main(name, workdir, results_json, command, *overrides):
         note += (" It also predicts which points touch another part (an MLP contact head trained by loss.contact) "
                  "and, at inference, aligns the parts' predicted contact points (the contact refinement, "
                  "docs/model.md, section \"Parts assembled together\").")
+    if config.model.object_pose:
+        note += (" A second network of the same architecture, trained on whole assembled objects "
+                 "(`--config mating_object`, data.whole_object), then poses the union of the parts as the "
+                 "refinement placed them, and the assembly is moved as one by that pose (model.object_pose): the "
+                 "object's orientation is read from the whole object, not from its largest part.")
     print(export_checkpoint(workdir, name, command, results_json=results_json, note=note, samples=samples,
                             overrides=overrides))
 

@@ -29,6 +29,14 @@ gaps 0.02-0.05); fracture, 1.6e-4 over 130 parts (7.4e-5 below 0.02, 6.0e-5 at 0
 squeezed to gaps 1e-2 / 3e-3, at most 8.3e-4 (both models), against tolerances of 0.05 and
 0.16 there; no part changed its kNN graph (on the generator-1.2 samples 2 of 56 mating parts
 did, the worst by 0.12); the frame-free network: median 2.8.
+
+``mating_object`` (``mating_contact`` then the object stage) also reads the union of the posed
+parts: its PCA frame (the tolerance takes the smaller of the part's and the union's gap) and its
+kNN graph, built on points that carry the first stage's differences (about 1e-4: the
+refinement's), so its graph can change where a part's own cannot. Objects whose union graph
+changed are reported and left out like parts whose graph changed: 1 of the 28 stored objects
+(a Table, error 7.5e-3), 4 of the 8 squeezed ones (largest 3.6e-2); the others: at most 7.9e-4
+(stored), 9.1e-5 (squeezed).
 """
 import dataclasses
 import os
@@ -45,7 +53,7 @@ from jax_assembly import graph
 from jax_assembly.pretrained import pretrained_path
 from jax_assembly.testing import FLOAT32_EPS as EPS, float32_atol
 
-NAMES = ("mating", "fracture", "mating_contact")
+NAMES = ("mating", "fracture", "mating_object")   # mating_object runs mating_contact's network, refinement and search first
 DEPTH = 8  # centring, covariance and eigh, two edge convolutions, the point layer, pooling, read-out, the SVD head
 
 
@@ -82,14 +90,15 @@ def _relative_gap(pts):
 
 
 def _errors(params, config, pts, mask, Q, moved):
-    """Per part: ``|R' Q - R|_F`` and the RMS change of its assembled points, both float64."""
+    """Per part: ``|R' Q - R|_F`` and the RMS change of its assembled points, both float64; and the
+    assembled points of both runs."""
     R, t = (np.asarray(a, np.float64) for a in ja.assemble(params, pts, mask, config))
     R2, t2 = (np.asarray(a, np.float64) for a in ja.assemble(params, moved, mask, config))
     chex.assert_shape([R, R2], pts.shape[:2] + (3, 3))
     rot = np.linalg.norm(R2 @ Q - R, axis=(-1, -2))
     a = np.einsum("bpij,bpnj->bpni", R, pts) + t[:, :, None]
     b = np.einsum("bpij,bpnj->bpni", R2, moved) + t2[:, :, None]
-    return rot, np.sqrt(np.mean(np.sum((a - b) ** 2, -1), -1)), a
+    return rot, np.sqrt(np.mean(np.sum((a - b) ** 2, -1), -1)), a, b
 
 
 def _tolerance(gap, N):
@@ -114,16 +123,32 @@ def _report(name, what, gap, rot, same_graph):
 
 def _check(name, what, params, config, pts, mask, seed):
     Q, moved = _move_every_part(pts, seed)
-    rot, pt, assembled = _errors(params, config, pts, mask, Q, moved)
+    rot, pt, assembled, assembled_moved = _errors(params, config, pts, mask, Q, moved)
     k = config.model.k
     same = np.all(_graphs(pts, k) == _graphs(moved, k), axis=(-1, -2))
     gap = _relative_gap(pts)
     m = np.asarray(mask, bool)
+    if config.model.object_pose:
+        # the object stage reads the whole assembly: the union of the posed parts (every slot real
+        # in these samples). Its PCA frame's eigenvalues are those of the final assembly, and its
+        # kNN graph is built on points that carry the first stage's differences (~1e-4, the
+        # refinement's), far above a float32 rounding: an object whose union graph changed is
+        # counted with its parts, as a part whose own graph changed is
+        assert m.all(), "the union check assumes no padded slots"
+        B, P, N = pts.shape[:3]
+        union_gap = np.array([_relative_gap(assembled[b].reshape(-1, 3)) for b in range(B)])
+        gap = np.minimum(gap, union_gap[:, None])
+        union = lambda x: _graphs(x.reshape(B, 1, P * N, 3).astype(np.float32), k)
+        same_union = np.all(union(assembled) == union(assembled_moved), axis=(-1, -2))
+        print(f"\n{name} ({what}): {int(np.sum(~same_union))} of {B} objects changed the kNN graph of their union")
+    else:
+        same_union = np.ones((len(m), 1), bool)
+    assert (m & same).sum() >= 0.8 * m.sum(), f"{name}: {int((m & ~same).sum())} of {int(m.sum())} parts changed their kNN graph"
+    same = same & same_union
     _report(name, what, gap[m], rot[m], same[m])
     tol = _tolerance(gap, pts.shape[-2])
     size = np.max(np.abs(assembled[m]))
     ok = m & same
-    assert ok.sum() >= 0.8 * m.sum(), f"{name}: {int((m & ~same).sum())} of {int(m.sum())} parts changed their kNN graph"
     worst = np.argmax(np.where(ok, rot / tol, -1.0))
     assert np.all(rot[ok] <= tol[ok]), (f"{name} ({what}): pose error {rot.flat[worst]:.3g} > {tol.flat[worst]:.3g} "
                                         f"at relative gap {gap.flat[worst]:.3g}")
@@ -177,7 +202,7 @@ def test_the_frame_free_baseline_breaks_the_contract():
     cfg = dataclasses.replace(config, model=dataclasses.replace(config.model, frame="none"))
     pts, mask = s["points"][:4], s["mask"][:4]
     Q, moved = _move_every_part(pts, 0)
-    rot, pt, _ = _errors(params, cfg, pts, mask, Q, moved)
+    rot, pt, _, _ = _errors(params, cfg, pts, mask, Q, moved)
     m = np.asarray(mask, bool)
     assert np.median(rot[m]) > 0.1, np.median(rot[m])
     with pytest.raises(AssertionError, match="pose error"):

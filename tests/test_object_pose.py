@@ -127,6 +127,7 @@ def test_attach_object_pose_joins_two_checkpoints(tmp_path):
                               ["train.lr=0.5"])
     params, config = load_checkpoint(dest)
     assert config.model.object_pose and config.model.contact_head and config.train.lr == 0.5
+    assert config.name == "obj"
     chex.assert_trees_all_close(params["gen"]["object"]["head"], p2["gen"]["head"], atol=0, rtol=0)
     chex.assert_trees_all_close(params["gen"]["encoder"], p1["gen"]["encoder"], atol=0, rtol=0)
     b = bar_samples(2, P=2, N=40, seed=7, min_parts=2)

@@ -278,3 +278,42 @@ def test_shipped_contact_model_assembles_parts_relative_to_each_other():
 
     refined, own = anchored_pa(*poses[0]), anchored_pa(*ja.assemble(params, pts, mask, plain))
     assert refined >= own + 0.1, (refined, own)
+
+
+def test_shipped_object_model_poses_whole_objects_and_keeps_the_contact_stage():
+    """``mating_object``: its first stage is the shipped ``mating_contact`` (same parameters, same
+    refinement and search); its object model, on the 28 stored test samples assembled by their
+    ground truth (1024 points, 512 per piece) and turned by Haar-random rotations, places the
+    whole object (PA of the one part) far more often than ``mating``'s network does on the same
+    clouds, the weights it was warm-started from (75.0 % against 42.9 % here; on the validation
+    split 74.3 % against 46.4 %)."""
+    import dataclasses
+
+    import jax
+    from scipy.spatial.transform import Rotation
+
+    from jax_assembly.metrics import part_correct
+    from jax_assembly.model import forward, object_stage_config
+    params, config = ja.load_checkpoint("mating_object")
+    first, first_config = ja.load_checkpoint("mating_contact")
+    assert config.model.object_pose
+    assert dataclasses.replace(config.model, object_pose=False) == first_config.model
+    for key in ("encoder", "head"):
+        for a, b in zip(jax.tree_util.tree_leaves(params["gen"][key]), jax.tree_util.tree_leaves(first["gen"][key])):
+            np.testing.assert_array_equal(a, b)
+    s = dict(np.load(os.path.join(os.path.dirname(pretrained_path("mating_object")), "samples.npz")))
+    assert s["mask"].all() and s["points"].shape[1:] == (2, 512, 3)
+    y = (np.einsum("bpij,bpnj->bpni", s["rot"], s["points"]) + s["trans"][:, :, None]).reshape(-1, 1024, 3)
+    Q = Rotation.random(len(y), random_state=np.random.default_rng(0)).as_matrix().astype(np.float32)
+    c = y.mean(1, keepdims=True)
+    x = np.einsum("bij,bnj->bni", Q, y - c)[:, None]
+    gt_rot, gt_trans = np.swapaxes(Q, -1, -2)[:, None], c
+    ones = np.ones((len(y), 1), bool)
+    mating, _ = ja.load_checkpoint("mating")
+
+    def whole_pa(gen):
+        out = forward({"gen": gen}, x, ones, object_stage_config(config))
+        return float(np.mean(np.asarray(part_correct(x, out["rot"], out["trans"], gt_rot, gt_trans))))
+
+    pa_object, pa_mating = whole_pa(params["gen"]["object"]), whole_pa(mating["gen"])
+    assert pa_object >= 0.6 and pa_object >= pa_mating + 0.1, (pa_object, pa_mating)

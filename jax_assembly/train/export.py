@@ -49,7 +49,8 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
         _write_samples(dest, samples)
     lines = [f"# Shipped checkpoint `{name}`", "",
              f"Config `{config.name}` (rot_head={config.model.rot_head}, encoder={config.model.encoder}); "
-             f"the checkpoint of step {step} of a {config.train.steps}-step run on the synthetic "
+             + (f"the checkpoint of step {step} of a {config.train.steps}-step run" if step.isdigit() else
+                f"the checkpoint `{step}`") + " on the synthetic "
              f"`{config.data.subset_name}` benchmark "
              f"({_part_count(config.data)}, {config.data.num_points} points per part).",
              "", "Training command (from the repository root):", "", "    " + command, ""]
@@ -71,13 +72,14 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     return dest
 
 
-def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=()) -> str:
+def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=(), name: str | None = None) -> str:
     """Join a first-stage checkpoint (``parts_path``: a run, step or shipped name) and an
     object-pose model (``object_path``: trained with ``data.whole_object``) into one
     inference checkpoint at ``dest`` with ``model.object_pose=True`` (and ``overrides``,
     ``key=value`` strings), readable by :func:`~jax_assembly.train.load_checkpoint`,
     ``bin/eval --workdir`` and :func:`export_checkpoint`. The two models must share their
-    architecture (:func:`~jax_assembly.model.object_stage_config`); returns ``dest``."""
+    architecture (:func:`~jax_assembly.model.object_stage_config`). The joined config is named
+    ``name`` (default: the object model's config name); returns ``dest``."""
     import dataclasses
 
     from ..model import object_stage_config
@@ -92,7 +94,8 @@ def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=(
         diff = [f.name for f in dataclasses.fields(want) if getattr(want, f.name) != getattr(got, f.name)]
         raise ValueError(f"the object model's architecture differs from the first stage's in model."
                          f"{', model.'.join(diff)}: train it from the same model config")
-    config = dataclasses.replace(config, model=dataclasses.replace(config.model, object_pose=True))
+    config = dataclasses.replace(config, name=name or obj_config.name,
+                                 model=dataclasses.replace(config.model, object_pose=True))
     if overrides:
         config = override(config, list(overrides))
     keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
