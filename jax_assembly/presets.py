@@ -129,7 +129,10 @@ def mating_object() -> Config:
     ``mating_contact``), so the assembly's orientation comes from the whole object instead of
     its largest part; ``scripts/attach_object_pose.py`` joins the two into one checkpoint.
 
-    Expected: 10000 steps (batch 8 objects) on 2 cores, about an hour; results in
+    Expected: 10000 steps (batch 8 objects) on 2 cores, about 75 minutes at 0.38 s per step
+    (and the ``mating`` data): whole-object validation PA 46.4 -> 74.3 %. Joined to the shipped
+    ``mating_contact`` it is the shipped ``mating_object``: generator 1.3's test split PA 25.06 %
+    (``mating_contact``: 21.70 %), PA* 55.26 %; docs/results/together/object/,
     docs/research/together.md ("A pose for the assembled object")."""
     c = _replace(mating(), data=dict(whole_object=True, num_points=1024),
                  train=dict(steps=OBJECT_STEPS, lr=3e-4, eval_every=2000, ckpt_every=500, init_from="mating"))
