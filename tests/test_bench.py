@@ -13,7 +13,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def test_bench_quick_writes_valid_json(tmp_path):
     out = tmp_path / "bench.json"
-    res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "bench"), "--quick", "--out", str(out),
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "bench"), "--quick", "--reps", "2", "--out", str(out),
                           "--set", "model.fa_width=12"],
                          capture_output=True, text=True, timeout=900, cwd=str(tmp_path))
     assert res.returncode == 0, res.stderr[-3000:]

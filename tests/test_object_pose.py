@@ -51,7 +51,7 @@ def test_the_object_stage_moves_the_assembly_as_one_by_the_pose_of_the_union(bar
     params, _, pts, mask, out = bars
     R1, t1 = out["rot_parts"], out["trans_parts"]
     union = posed(R1, t1, pts).reshape(2, 1, 120, 3)
-    obj = forward({"gen": params["gen"]["object"]}, union, jnp.ones((2, 1), bool), BASE)
+    obj = jax.jit(lambda u: forward({"gen": params["gen"]["object"]}, u, jnp.ones((2, 1), bool), BASE))(union)
     S, u = obj["rot"][:, 0], obj["trans"][:, 0]
     assert float(jnp.min(g.geodesic_distance(S, jnp.eye(3)))) > 1e-2       # the stage does move the object
     chex.assert_trees_all_close(out["rot"], jnp.einsum("bij,bpjk->bpik", S, R1), atol=1e-5, rtol=0)
@@ -73,9 +73,10 @@ def test_padded_slots_repeat_the_real_parts_round_robin():
     pad = lambda x: jnp.concatenate([x, jnp.zeros_like(x)], axis=1)
     padded_pts, padded_mask = pad(pts), jnp.array([[True, True, False, False]])
     Rp = jnp.concatenate([R, jnp.broadcast_to(jnp.eye(3), (1, 2, 3, 3))], axis=1)
-    Rpad, tpad = ja.model.object_pose(params["gen"]["object"], padded_pts, padded_mask, Rp, pad(t), cfg)
-    Rtw, ttw = ja.model.object_pose(params["gen"]["object"], jnp.concatenate([pts, pts], 1), jnp.ones((1, 4), bool),
-                                    jnp.concatenate([R, R], 1), jnp.concatenate([t, t], 1), cfg)
+    stage = jax.jit(lambda *a: ja.model.object_pose(params["gen"]["object"], *a, cfg))    # one compilation
+    Rpad, tpad = stage(padded_pts, padded_mask, Rp, pad(t))
+    Rtw, ttw = stage(jnp.concatenate([pts, pts], 1), jnp.ones((1, 4), bool), jnp.concatenate([R, R], 1),
+                     jnp.concatenate([t, t], 1))
     chex.assert_trees_all_close(Rpad[:, :2], Rtw[:, :2], atol=1e-5, rtol=0)
     chex.assert_trees_all_close(tpad[:, :2], ttw[:, :2], atol=1e-5, rtol=0)
     chex.assert_trees_all_close(Rpad[:, 2:], jnp.broadcast_to(jnp.eye(3), (1, 2, 3, 3)), atol=0, rtol=0)
