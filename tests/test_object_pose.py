@@ -64,8 +64,7 @@ def test_the_object_stage_moves_the_assembly_as_one_by_the_pose_of_the_union(bar
 def test_padded_slots_repeat_the_real_parts_round_robin():
     """With 2 real parts in 4 slots, the union is parts 0, 1, 0, 1: the same cloud as 2 real parts
     given twice, so the object stage gives what it gives for that 4-part input."""
-    params = ja.init_params(jax.random.PRNGKey(2), dataclasses.replace(BASE, object_pose=True))
-    cfg = dataclasses.replace(BASE, object_pose=True)
+    params, cfg = ja.init_params(jax.random.PRNGKey(2), CFG), CFG
     b = bar_samples(1, P=2, N=30, seed=3, min_parts=2)
     pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
     R = g.random_rotation(jax.random.PRNGKey(3), (1, 2))

@@ -39,7 +39,7 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     if overrides:
         config = override(config, list(overrides))
     step = os.path.basename(resolve_checkpoint_dir(workdir))
-    keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head", "object")}
+    keep = _inference_params(params["gen"])
     dest = os.path.join(root or os.path.dirname(os.path.abspath(pretrained.__file__)), name)
     if os.path.exists(dest):
         shutil.rmtree(dest)
@@ -98,10 +98,15 @@ def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=(
                                  model=dataclasses.replace(config.model, object_pose=True))
     if overrides:
         config = override(config, list(overrides))
-    keep = {k: v for k, v in params["gen"].items() if k in ("encoder", "g_proj", "head")}
-    keep["object"] = {k: v for k, v in obj_params["gen"].items() if k in ("encoder", "g_proj", "head")}
+    keep = dict(_inference_params(params["gen"]), object=_inference_params(obj_params["gen"]))
     save_params(os.path.abspath(dest), {"gen": keep}, config)
     return dest
+
+
+def _inference_params(gen: dict) -> dict:
+    """The generator parameters inference reads (encoder with its contact head, correlation,
+    pose head, object stage); not the decoder."""
+    return {k: v for k, v in gen.items() if k in ("encoder", "g_proj", "head", "object")}
 
 
 def _part_count(dcfg) -> str:
