@@ -51,6 +51,11 @@ class ModelConfig:
                                      # it onto the network's (every part votes for the absolute pose)
     refine_starts: int = 0           # refinement: >1 searches, the ICP run from this many turns of the moving parts
                                      # (the network's pose first) and the best-meeting result kept
+    refine_greedy: bool = False      # refinement search: build the assembly from the anchor, one part per round (the
+                                     # unplaced part that best meets the placed ones joins), instead of searching
+                                     # every part where the network put it; needs refine_starts > 1
+    refine_prior: float = 0.1        # refinement search: penalty per radian of turn from the network's relative
+                                     # rotations (0: the contact points alone decide)
     object_pose: bool = False        # at inference, a second stage poses the union of the parts as the first placed
                                      # them (a model trained with data.whole_object, joined by
                                      # jax_assembly.train.attach_object_pose): the assembly's orientation comes

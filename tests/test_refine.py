@@ -165,17 +165,36 @@ def test_search_brings_back_parts_turned_beyond_the_basin_of_plain_icp():
     assert np.mean(err[32] < 0.25) >= 0.5, err[32]
 
 
+def test_greedy_assembly_registers_pieces_from_poses_that_know_nothing():
+    """The wavy-cut halves with their true contact points, and both halves in uniformly random
+    poses (rotation, and a shift of 0.3 per axis, so the network's translation says nothing):
+    the pairwise registration (``greedy``, 32 starts, no prior) puts most halves right relative to
+    the anchor; plain ICP from those poses puts none."""
+    b, pts, mask, Rg, logits, moved = _halves_with_true_contacts(8, 240, seed=21, noise_key=2)
+    tg = jnp.asarray(b["trans"])
+    rng = np.random.default_rng(22)
+    Rp = jnp.asarray(Rotation.random(16, random_state=rng).as_matrix().reshape(8, 2, 3, 3), jnp.float32)
+    tp = jnp.asarray(0.3 * rng.normal(size=(8, 2, 3)), jnp.float32)
+    run = jax.jit(refine_poses, static_argnames=("iters", "fraction", "starts", "greedy", "prior"))
+    pa = {}
+    for starts, greedy in ((0, False), (32, True)):
+        R, t = run(pts, mask, Rp, tp, logits, iters=15, fraction=0.3, starts=starts, greedy=greedy, prior=0.0)
+        pa[greedy] = float(metrics.object_metrics(pts, mask, R, t, Rg, tg)["pa_anchored"].mean())
+    assert pa[False] <= 0.125, pa
+    assert pa[True] >= 0.6, pa
+
+
 CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
                   head_trans="vector", vn_head_channels=(8, 4), head_hidden=16, recon=False, adv=False, te=False,
                   contact_head=True, refine_iters=4, refine_fraction=1.0, refine_consensus=True)
 
 
-@pytest.mark.parametrize("starts", [0, 6])
-def test_refined_assembly_keeps_the_contract(starts):
+@pytest.mark.parametrize("starts,greedy", [(0, False), (6, False), (6, True)])
+def test_refined_assembly_keeps_the_contract(starts, greedy):
     """Every part moved by its own uniformly random rotation and shift: the refined assembly is
-    unchanged; the parts' order does not matter; training sees the network's own poses. With and
-    without the search over starts."""
-    cfg = dataclasses.replace(CFG, refine_starts=starts)
+    unchanged; the parts' order does not matter; training sees the network's own poses. Without
+    the search over starts, with it, and with the greedy assembly."""
+    cfg = dataclasses.replace(CFG, refine_starts=starts, refine_greedy=greedy)
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))
     b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
@@ -205,6 +224,10 @@ def test_refinement_needs_the_contact_head():
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_fraction=0.0))
     with pytest.raises(ValueError, match="refine_starts"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_starts=-1))
+    with pytest.raises(ValueError, match="refine_greedy"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_greedy=True, refine_starts=0))
+    with pytest.raises(ValueError, match="refine_prior"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_prior=-1.0))
 
 
 def test_consensus_moves_the_refined_assembly_rigidly_towards_the_network():

@@ -33,7 +33,7 @@ def model_config(config) -> ModelConfig:
 
 
 _STAGE_ONLY = ("contact_head", "contact_mlp", "contact_pool", "refine_iters", "refine_fraction", "refine_consensus",
-               "refine_starts", "object_pose")
+               "refine_starts", "refine_greedy", "refine_prior", "object_pose")
 
 
 def object_stage_config(config) -> ModelConfig:
@@ -86,6 +86,11 @@ def init_params(key, config):
     if cfg.refine_iters < 0 or not 0 < cfg.refine_fraction <= 1 or cfg.refine_starts < 0:
         raise ValueError(f"model.refine_iters and model.refine_starts must be >= 0 and model.refine_fraction in "
                          f"(0, 1]; got {cfg.refine_iters}, {cfg.refine_starts}, {cfg.refine_fraction}")
+    if cfg.refine_greedy and cfg.refine_starts < 2:
+        raise ValueError("model.refine_greedy builds the assembly by a search over start rotations: set "
+                         f"model.refine_starts > 1 (got {cfg.refine_starts})")
+    if cfg.refine_prior < 0:
+        raise ValueError(f"model.refine_prior must be >= 0; got {cfg.refine_prior}")
     if cfg.part_context:
         clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"),
                                        ("fa_branches != 'average'", cfg.fa_branches != "average"),
@@ -234,7 +239,8 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
     if cfg.refine_iters and refine:
         extra.update(rot_net=R, trans_net=trans)
         R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
-                                cfg.refine_fraction, cfg.refine_consensus, cfg.refine_starts)
+                                cfg.refine_fraction, cfg.refine_consensus, cfg.refine_starts, cfg.refine_greedy,
+                                cfg.refine_prior)
     if cfg.object_pose and refine:
         extra.update(rot_parts=R, trans_parts=trans)
         R, trans = object_pose(gen["object"], parts_BxPxNx3, mask, R, trans, cfg)

@@ -29,7 +29,7 @@ import numpy as np
 
 from .. import geometry as g
 
-__all__ = ["rigid_fit", "SIGMA", "TAU", "MATCH", "PRIOR", "start_rotations", "refine_poses"]
+__all__ = ["rigid_fit", "SIGMA", "TAU", "MATCH", "PRIOR", "ANCHORS", "start_rotations", "refine_poses"]
 
 
 def rigid_fit(src_xNx3, dst_xNx3, w_xN):
@@ -71,8 +71,15 @@ PRIOR = 0.1
 """The search's penalty per radian of turn away from the network's relative rotations."""
 
 
+ANCHORS = 3
+"""The greedy assembly's places to start a pair's registration from, on each part of the pair:
+its contact centroid and ``ANCHORS - 1`` contact points spread over its contact set (so every
+start rotation is tried from ``ANCHORS ** 2`` offsets)."""
+
+
 def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPxN, iters: int,
-                 fraction: float = 0.15, consensus: bool = False, starts: int = 0):
+                 fraction: float = 0.15, consensus: bool = False, starts: int = 0, greedy: bool = False,
+                 prior: float = PRIOR):
     """The poses after ``iters`` rounds of ICP between the parts' contact sets (see the module
     docstring); ``fraction`` of every part's points form its contact set. Returns
     ``(rot, trans)``; padded parts keep theirs, and so does the anchor unless ``consensus``:
@@ -87,7 +94,15 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     points end with a partner, less a penalty for turning away from the network's relative
     rotations); then the ICP moves all parts together as without the search. The turns act in
     the assembled frame, so the search keeps the equivariance, and the order goes by the parts'
-    sizes, not their slots."""
+    sizes, not their slots.
+
+    ``greedy`` (with ``starts > 1``) builds the assembly from pairs instead, for pieces whose
+    network poses are far off (:func:`_pairwise_assembly`): every ordered pair of parts is
+    registered by its contact points alone (from every start), and the assembly grows from the
+    anchor along the best-meeting pairs; then the joint ICP. A part's pose then depends on its
+    neighbour's, not on the network's translation for it.
+    ``prior`` is the search's penalty per radian of turn from the network's relative rotations
+    (0 trusts the contact points alone)."""
     mask = mask_BxP.astype(bool)
     B, P, N, _ = points_BxPxNx3.shape
     k = max(4, min(N, int(round(fraction * N))))
@@ -122,7 +137,9 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
         return jax.lax.fori_loop(0, iters, step, (R0, t0))
 
     R, t = rot_BxPx3x3, trans_BxPx3
-    if starts > 1:
+    if starts > 1 and greedy:
+        R, t = _pairwise_assembly(src, prob, mask, anchor, R, t, iters, starts, prior)
+    elif starts > 1:
         mu = jnp.sum(prob[..., None] * src, axis=-2) / jnp.maximum(jnp.sum(prob, -1), 1e-12)[..., None]   # B x P x 3
         turns = jnp.asarray(start_rotations(starts), points_BxPxNx3.dtype)
         order = jnp.argsort(-g.part_sizes(points_BxPxNx3, mask), axis=-1)                  # B x P, largest first
@@ -136,7 +153,7 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
                 R0 = jnp.where(one[..., None, None], jnp.einsum("ij,bpjk->bpik", Q, R), R)
                 t0 = jnp.where(one[..., None], c - jnp.einsum("bpij,bpj->bpi", R0, mu), t)
                 R1, t1 = icp(R0, t0, one)
-                return R1, t1, _fit_score(one, anchor, R1, rot_BxPx3x3, prob, matches(R1, t1)[2], has_other)
+                return R1, t1, _fit_score(one, anchor, R1, rot_BxPx3x3, prob, matches(R1, t1)[2], has_other, prior)
 
             Rs, ts, score = jax.lax.map(run, turns)                                         # S x ...
             best = jnp.argmax(score, axis=0)                                                 # B
@@ -156,16 +173,131 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     return R, t
 
 
-def _fit_score(scored_BxP, anchor_B, R, rot_net, prob_BxPxk, e2_BxPxk, has_other_BxPx1):
-    """``[B]``: how well the ``scored`` parts meet the others, for the search: the share of
-    their contact mass (contact probabilities, parts that have another part) whose match lies
-    within about ``MATCH``, less ``PRIOR`` per radian that their rotations relative to the anchor
-    are turned away from the network's (the network's relative pose is evidence too)."""
-    w = prob_BxPxk * has_other_BxPx1 * scored_BxP[..., None]
-    inlier = jnp.sum(w * jnp.exp(-e2_BxPxk / (2 * MATCH ** 2)), axis=(1, 2)) / jnp.maximum(jnp.sum(w, (1, 2)), 1e-12)
+def _spread_points(x_BxPxkx3, w_BxPxk, mu_BxPx3, count):
+    """``[B, P, count, 3]``: the contact centroid, then ``count - 1`` contact points spread over the
+    set (farthest-point order from the centroid, points of contact weight below 0.5 skipped
+    where others are left): where a part's contact set spans several interfaces, the places a
+    registration may start from."""
+    heavy = w_BxPxk >= 0.5
+    heavy = heavy | ~jnp.any(heavy, -1, keepdims=True)
+    picked = [mu_BxPx3]
+    d = jnp.sum((x_BxPxkx3 - mu_BxPx3[..., None, :]) ** 2, -1)
+    for _ in range(count - 1):
+        n = jnp.argmax(jnp.where(heavy, d, -1.0), -1)
+        p = jnp.take_along_axis(x_BxPxkx3, n[..., None, None], axis=-2)[..., 0, :]
+        picked.append(p)
+        d = jnp.minimum(d, jnp.sum((x_BxPxkx3 - p[..., None, :]) ** 2, -1))
+    return jnp.stack(picked, axis=-2)
+
+
+def _pairwise_assembly(src_BxPxkx3, prob_BxPxk, mask_BxP, anchor_B, R, t, iters, starts, prior, anchors=ANCHORS):
+    """The greedy assembly of :func:`refine_poses`. In the assembled frame of the poses ``(R, t)``:
+
+    1. every ordered pair (i, j) of valid parts is registered by their contact points alone: the
+       posed contact points of i, turned by each of :func:`start_rotations` and shifted so that
+       one of i's :data:`ANCHORS` places (:func:`_spread_points`) lies on one of j's, are moved
+       by ``iters`` rounds of the soft-match ICP onto j's (j fixed); the start whose result
+       meets best is kept, as the motion ``M_ij`` and its
+       score ``s_ij``: the contact mass of i and of j that finds a partner within ``MATCH``
+       (both ways, per contact point of a set), less ``prior`` per radian of ``M_ij``'s turn
+       (the turn away from the poses' relative rotation);
+    2. the assembly grows from the anchor (motion identity): in every round the unplaced part i
+       and placed part j with the highest ``s_ij`` are joined, ``M_i = M_j M_ij``.
+
+    Returns the poses moved by the ``M_i``. Everything acts on posed points, so rotating or
+    shifting an input part changes nothing, and the choice goes by scores, not slots."""
+    B, P, k, _ = src_BxPxkx3.shape
+    posed = jnp.einsum("bpij,bpkj->bpki", R, src_BxPxkx3) + t[:, :, None]                  # B x P x k x 3
+    w = prob_BxPxk
+    mu = jnp.einsum("bpk,bpkd->bpd", w, posed) / jnp.maximum(jnp.sum(w, -1), 1e-12)[..., None]
+    mov = jnp.broadcast_to(posed[:, :, None], (B, P, P, k, 3))                              # i moves (axis 1)
+    fix = jnp.broadcast_to(posed[:, None], (B, P, P, k, 3))                                 # onto j (axis 2)
+    pm = jnp.broadcast_to(w[:, :, None], (B, P, P, k))
+    pf = jnp.broadcast_to(w[:, None], (B, P, P, k))
+    log_pf = jnp.log(jnp.maximum(pf, 1e-12))
+    eye = jnp.eye(3, dtype=posed.dtype)
+
+    def apply(M, x):
+        return jnp.einsum("...ij,...kj->...ki", M[0], x) + M[1][..., None, :]
+
+    anc = _spread_points(posed, w, mu, anchors)                                              # B x P x T x 3
+
+    def one_start(start):
+        Q, a, c = start
+        R0 = jnp.broadcast_to(Q, (B, P, P, 3, 3))
+        t0 = anc[:, None, :, c] - jnp.einsum("ij,bpj->bpi", Q, anc[:, :, a])[:, :, None]   # B x P x P x 3
+
+        def step(_, M):
+            x = apply(M, mov)
+            d2 = g.pairwise_sq_dists(x, fix)                                                # B x P x P x k x k
+            a = jax.nn.softmax(log_pf[..., None, :] - d2 / (2 * SIGMA ** 2), axis=-1)
+            dst = jnp.einsum("...km,...md->...kd", a, fix)
+            e2 = jnp.sum((dst - x) ** 2, -1)
+            dR, dt = rigid_fit(x, dst, pm * jnp.exp(-e2 / (2 * TAU ** 2)))
+            return jnp.einsum("...ij,...jk->...ik", dR, M[0]), jnp.einsum("...ij,...j->...i", dR, M[1]) + dt
+
+        M = jax.lax.fori_loop(0, iters, step, (R0, t0))
+        d2 = g.pairwise_sq_dists(apply(M, mov), fix)
+        near = lambda e2: jnp.exp(-e2 / (2 * MATCH ** 2))
+        met = (jnp.sum(pm * near(jnp.min(d2, -1)), -1) / jnp.maximum(jnp.sum(pm, -1), 1e-12)
+               + jnp.sum(pf * near(jnp.min(d2, -2)), -1) / jnp.maximum(jnp.sum(pf, -1), 1e-12))
+        turn = g.geodesic_distance(M[0], jnp.broadcast_to(eye, M[0].shape))
+        return M, met - prior * turn
+
+    T = anc.shape[2]
+    Qs = jnp.asarray(start_rotations(starts), posed.dtype)
+    combos = (jnp.repeat(Qs, T * T, axis=0), jnp.tile(jnp.repeat(jnp.arange(T), T), starts),
+              jnp.tile(jnp.arange(T), starts * T))
+    Ms, score = jax.lax.map(one_start, combos)                                               # S T T x B x P x P
+    best = jnp.argmax(score, axis=0)                                                         # B x P x P
+    M_R = jnp.take_along_axis(Ms[0], best[None, ..., None, None], axis=0)[0]                 # B x P x P x 3 x 3
+    M_t = jnp.take_along_axis(Ms[1], best[None, ..., None], axis=0)[0]
+    s_ij = jnp.max(score, axis=0)
+    valid = mask_BxP[:, :, None] & mask_BxP[:, None, :] & ~jnp.eye(P, dtype=bool)[None]
+    s_ij = jnp.where(valid, s_ij, -jnp.inf)
+
+    placed0 = mask_BxP & (jnp.arange(P)[None] == anchor_B[:, None])
+    G_R0 = jnp.broadcast_to(eye, (B, P, 3, 3))
+    G_t0 = jnp.zeros((B, P, 3), posed.dtype)
+
+    def grow(_, state):
+        G_R, G_t, placed = state
+        cand = jnp.where(~placed[:, :, None] & placed[:, None, :], s_ij, -jnp.inf)           # B x P(i) x P(j)
+        flat = jnp.argmax(cand.reshape(B, P * P), -1)
+        i, j = flat // P, flat % P
+        ok = jnp.isfinite(jnp.max(cand.reshape(B, P * P), -1))                               # B: a pair is left
+        take = lambda x, n: jnp.take_along_axis(x, n.reshape((B,) + (1,) * (x.ndim - 1)), axis=1)[:, 0]
+        Rij = take(take(M_R, i), j)
+        tij = take(take(M_t, i), j)
+        Rj, tj = take(G_R, j), take(G_t, j)
+        Ri_new = jnp.einsum("bij,bjk->bik", Rj, Rij)
+        ti_new = jnp.einsum("bij,bj->bi", Rj, tij) + tj
+        one = ok[:, None] & (jnp.arange(P)[None] == i[:, None])                              # B x P
+        return (jnp.where(one[..., None, None], Ri_new[:, None], G_R),
+                jnp.where(one[..., None], ti_new[:, None], G_t), placed | one)
+
+    G_R, G_t, _ = jax.lax.fori_loop(0, P - 1, grow, (G_R0, G_t0, placed0))
+    return jnp.einsum("bpij,bpjk->bpik", G_R, R), jnp.einsum("bpij,bpj->bpi", G_R, t) + G_t
+
+
+def _relative_turn(anchor_B, R, rot_net):
+    """``[B, P]``: the angle between each part's rotation relative to the anchor and the network's."""
     pick = lambda x: jnp.take_along_axis(x, anchor_B.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)     # B x 1 x ...
     rel = jnp.einsum("bpij,bqkj->bpik", R, pick(R))
     rel_net = jnp.einsum("bpij,bqkj->bpik", rot_net, pick(rot_net))
-    turn = g.geodesic_distance(rel, rel_net)                                                 # B x P
+    return g.geodesic_distance(rel, rel_net)
+
+
+def _fit_score(scored_BxP, anchor_B, R, rot_net, prob_BxPxk, e2_BxPxk, has_other_BxPx1, prior=PRIOR):
+    """``[B]``: how well the ``scored`` parts meet the others, for the search: the share of
+    their contact mass (contact probabilities, parts that have another part) whose match lies
+    within about ``MATCH``, less ``prior`` per radian that their rotations relative to the anchor
+    are turned away from the network's (the network's relative pose is evidence too)."""
+    w = prob_BxPxk * has_other_BxPx1 * scored_BxP[..., None]
+    inlier = jnp.sum(w * jnp.exp(-e2_BxPxk / (2 * MATCH ** 2)), axis=(1, 2)) / jnp.maximum(jnp.sum(w, (1, 2)), 1e-12)
+    turn = _relative_turn(anchor_B, R, rot_net)                                              # B x P
     turn = jnp.sum(turn * scored_BxP, -1) / jnp.maximum(jnp.sum(scored_BxP, -1), 1)
-    return inlier - PRIOR * turn
+    return inlier - prior * turn
+
+
+
