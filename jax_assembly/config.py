@@ -51,8 +51,8 @@ class ModelConfig:
                                      # it onto the network's (every part votes for the absolute pose)
     refine_starts: int = 0           # refinement: >1 searches, the ICP run from this many turns of the moving parts
                                      # (the network's pose first) and the best-meeting result kept
-    refine_greedy: bool = False      # refinement search: build the assembly from the anchor, one part per round (the
-                                     # unplaced part that best meets the placed ones joins), instead of searching
+    refine_greedy: bool = False      # refinement search: register every pair of parts by their contact points and grow
+                                     # the assembly from the anchor along the best-meeting pairs, instead of searching
                                      # every part where the network put it; needs refine_starts > 1
     refine_prior: float = 0.1        # refinement search: penalty per radian of turn from the network's relative
                                      # rotations (0: the contact points alone decide)

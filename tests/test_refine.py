@@ -170,7 +170,7 @@ def test_greedy_assembly_registers_pieces_from_poses_that_know_nothing():
     poses (rotation, and a shift of 0.3 per axis, so the network's translation says nothing):
     the pairwise registration (``greedy``, 32 starts, no prior) puts most halves right relative to
     the anchor; plain ICP from those poses puts none."""
-    b, pts, mask, Rg, logits, moved = _halves_with_true_contacts(8, 240, seed=21, noise_key=2)
+    b, pts, mask, Rg, logits, _ = _halves_with_true_contacts(8, 240, seed=21, noise_key=2)
     tg = jnp.asarray(b["trans"])
     rng = np.random.default_rng(22)
     Rp = jnp.asarray(Rotation.random(16, random_state=rng).as_matrix().reshape(8, 2, 3, 3), jnp.float32)

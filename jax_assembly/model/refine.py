@@ -230,8 +230,8 @@ def _pairwise_assembly(src_BxPxkx3, prob_BxPxk, mask_BxP, anchor_B, R, t, iters,
         def step(_, M):
             x = apply(M, mov)
             d2 = g.pairwise_sq_dists(x, fix)                                                # B x P x P x k x k
-            a = jax.nn.softmax(log_pf[..., None, :] - d2 / (2 * SIGMA ** 2), axis=-1)
-            dst = jnp.einsum("...km,...md->...kd", a, fix)
+            soft = jax.nn.softmax(log_pf[..., None, :] - d2 / (2 * SIGMA ** 2), axis=-1)
+            dst = jnp.einsum("...km,...md->...kd", soft, fix)
             e2 = jnp.sum((dst - x) ** 2, -1)
             dR, dt = rigid_fit(x, dst, pm * jnp.exp(-e2 / (2 * TAU ** 2)))
             return jnp.einsum("...ij,...jk->...ik", dR, M[0]), jnp.einsum("...ij,...j->...i", dR, M[1]) + dt
@@ -280,14 +280,6 @@ def _pairwise_assembly(src_BxPxkx3, prob_BxPxk, mask_BxP, anchor_B, R, t, iters,
     return jnp.einsum("bpij,bpjk->bpik", G_R, R), jnp.einsum("bpij,bpj->bpi", G_R, t) + G_t
 
 
-def _relative_turn(anchor_B, R, rot_net):
-    """``[B, P]``: the angle between each part's rotation relative to the anchor and the network's."""
-    pick = lambda x: jnp.take_along_axis(x, anchor_B.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)     # B x 1 x ...
-    rel = jnp.einsum("bpij,bqkj->bpik", R, pick(R))
-    rel_net = jnp.einsum("bpij,bqkj->bpik", rot_net, pick(rot_net))
-    return g.geodesic_distance(rel, rel_net)
-
-
 def _fit_score(scored_BxP, anchor_B, R, rot_net, prob_BxPxk, e2_BxPxk, has_other_BxPx1, prior=PRIOR):
     """``[B]``: how well the ``scored`` parts meet the others, for the search: the share of
     their contact mass (contact probabilities, parts that have another part) whose match lies
@@ -295,7 +287,10 @@ def _fit_score(scored_BxP, anchor_B, R, rot_net, prob_BxPxk, e2_BxPxk, has_other
     are turned away from the network's (the network's relative pose is evidence too)."""
     w = prob_BxPxk * has_other_BxPx1 * scored_BxP[..., None]
     inlier = jnp.sum(w * jnp.exp(-e2_BxPxk / (2 * MATCH ** 2)), axis=(1, 2)) / jnp.maximum(jnp.sum(w, (1, 2)), 1e-12)
-    turn = _relative_turn(anchor_B, R, rot_net)                                              # B x P
+    pick = lambda x: jnp.take_along_axis(x, anchor_B.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)     # B x 1 x ...
+    rel = jnp.einsum("bpij,bqkj->bpik", R, pick(R))
+    rel_net = jnp.einsum("bpij,bqkj->bpik", rot_net, pick(rot_net))
+    turn = g.geodesic_distance(rel, rel_net)                                                 # B x P
     turn = jnp.sum(turn * scored_BxP, -1) / jnp.maximum(jnp.sum(scored_BxP, -1), 1)
     return inlier - prior * turn
 
