@@ -56,6 +56,10 @@ class ModelConfig:
                                      # every part where the network put it; needs refine_starts > 1
     refine_prior: float = 0.1        # refinement search: penalty per radian of turn from the network's relative
                                      # rotations (0: the contact points alone decide)
+    refine_segments: int = 0         # greedy assembly: >1 cuts every part's contact set into this many patches (walls
+                                     # it may share with different neighbours) and registers patch against patch
+    refine_overlap: float = 0.0      # greedy assembly: penalty for a pair whose registration lays the moving part's
+                                     # outer surface (low contact logits) onto the other part (0 = off)
     object_pose: bool = False        # at inference, a second stage poses the union of the parts as the first placed
                                      # them (a model trained with data.whole_object, joined by
                                      # jax_assembly.train.attach_object_pose): the assembly's orientation comes
@@ -68,6 +72,10 @@ class ModelConfig:
                                      # by loss.contact on labels read off the ground-truth assembly
     contact_mlp: int = 0             # contact head: 0 = a linear map of each point's feature; >0 = an MLP of this
                                      # width on the point's feature next to the part's pooled feature
+    pair_match: int = 0              # contact MLP head: >0 adds per-point invariant descriptors of this width, and
+                                     # pair logits "point n of part i meets part j" from how well n's descriptor
+                                     # matches j's contact points' (trained by loss.pair_contact); the greedy
+                                     # assembly then registers every pair by its own points
     contact_pool: bool = False       # fa encoder (needs contact_head): each branch also pools the point features
                                      # and frame coordinates weighted by softmax(contact logits), so the pose
                                      # reads where the fracture surface lies
@@ -149,6 +157,8 @@ class LossConfig:
     branch: float = 0.5              # model.fa_branches="hypotheses": cross-entropy of the branch scores
                                      # towards the branch whose pose is closest to the ground truth
     contact: float = 0.0             # model.contact_head: class-balanced cross-entropy of the contact logits
+    pair_contact: float = 0.0        # model.pair_match: cross-entropy, on every part's true contact points, of
+                                     # which other part they meet (the softmax over partners of the pair head)
     contact_radius: float = 0.04     # a point is a contact point within this distance of another part's points
                                      # (objects have unit size; 512 points per part are ~0.04 apart)
     azimuth_free: Tuple[str, ...] = ()  # categories whose pose losses take the best rotation of the whole

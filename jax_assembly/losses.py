@@ -15,7 +15,7 @@ from . import geometry as g
 
 __all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
            "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth",
-           "best_hypothesis", "branch_loss", "contact_labels", "contact_loss",
+           "best_hypothesis", "branch_loss", "contact_labels", "pair_contact_labels", "contact_loss", "pair_contact_loss",
            "SYMMETRY_TURNS", "SHARED_RADIUS", "shared_points", "turn_ratios", "self_symmetric", "best_symmetry"]
 
 
@@ -75,6 +75,22 @@ def contact_labels(gt_BxPxNx3, mask_BxP, radius):
 
     labels = jnp.moveaxis(jax.lax.map(one, jnp.arange(P)), 0, 1)           # B x P x N
     return labels & mask_BxP.astype(bool)[..., None]
+
+
+def pair_contact_labels(gt_BxPxNx3, mask_BxP, radius):
+    """``bool [B, P, P, N]``: ``[b, i, j, n]`` says whether point n of valid part i lies within
+    ``radius`` of a point of valid part j (j != i) in the ground-truth assembly: which part each
+    fracture point meets (:func:`contact_labels` is their ``any`` over j)."""
+    B, P, N, _ = gt_BxPxNx3.shape
+    gt = jax.lax.stop_gradient(gt_BxPxNx3)
+    valid = mask_BxP.astype(bool)
+
+    def one(j):                                                            # every part against part j
+        return g.nearest_sq_dists(gt, gt[:, j][:, None]) < radius * radius  # B x P(i) x N
+
+    labels = jnp.moveaxis(jax.lax.map(one, jnp.arange(P)), 0, 2)           # B x P(i) x P(j) x N
+    pair = valid[:, :, None] & valid[:, None, :] & ~jnp.eye(P, dtype=bool)[None]
+    return labels & pair[..., None]
 
 
 def contact_loss(logits_BxPxN, labels_BxPxN, mask_BxP):
@@ -238,3 +254,17 @@ def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_B
     score_GxBxP = jnp.where(ok_GxB[:, :, None], jnp.einsum("gab,xpab->gxp", G, M), -jnp.inf)
     gT = jnp.swapaxes(G[jnp.argmax(score_GxBxP, axis=0)], -1, -2)       # B x (P or 1) x 3 x 3
     return gT @ R_BxPx3x3, (gT @ t_BxPx3[..., None])[..., 0]
+
+
+def pair_contact_loss(log_p_BxPxPxN, pair_labels_BxPxPxN, mask_BxP):
+    """Cross-entropy of which part every fracture point meets (``model.pair_match``): for every
+    point of a valid part that meets another part in the ground truth, ``-sum_j y_j log p_j`` with
+    ``y`` the parts it meets, normalised to sum 1 (``log_p`` over the partners j, axis 2); the mean
+    over those points. The contact loss teaches where the fracture surface is, this one which
+    neighbour each of its points faces."""
+    y = pair_labels_BxPxPxN.astype(log_p_BxPxPxN.dtype)
+    y = y * (mask_BxP.astype(bool)[:, None, :, None] & mask_BxP.astype(bool)[:, :, None, None])
+    n = jnp.sum(y, axis=2, keepdims=True)                                                     # B x P x 1 x N
+    per_point = -jnp.sum(y / jnp.maximum(n, 1.0) * log_p_BxPxPxN, axis=2)                    # B x P x N
+    has = n[:, :, 0] > 0
+    return jnp.sum(jnp.where(has, per_point, 0.0)) / jnp.maximum(jnp.sum(has), 1)

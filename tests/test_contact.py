@@ -42,6 +42,33 @@ def test_labels_match_a_kd_tree_over_the_other_valid_parts():
     assert 0.02 < got[mask].mean() < 0.9
 
 
+def test_pair_labels_match_a_kd_tree_part_by_part_and_their_union_is_the_labels():
+    """``pair_contact_labels[b, i, j]``: the points of part i within the radius of part j, against
+    a kd-tree on part j alone; nothing for padded parts or i == j; their ``any`` over j is
+    :func:`contact_labels`. Cubes side by side along x: the middle ones meet both neighbours,
+    with different points."""
+    rng = np.random.default_rng(1)
+    B, P = 2, 4
+    pts = rng.uniform(-0.1, 0.1, (B, P, N, 3)).astype(np.float32)
+    pts[:, :, :, 0] += np.arange(P)[None, :, None] * 0.21
+    mask = np.array([[1, 1, 1, 1], [1, 1, 1, 0]], bool)
+    radius = 0.06
+    got = np.asarray(losses.pair_contact_labels(jnp.asarray(pts), jnp.asarray(mask), radius))
+    assert got.shape == (B, P, P, N)
+    for b in range(B):
+        for i in range(P):
+            for j in range(P):
+                if i == j or not (mask[b, i] and mask[b, j]):
+                    assert not got[b, i, j].any(), (b, i, j)
+                    continue
+                d = cKDTree(pts[b, j]).query(pts[b, i])[0]
+                np.testing.assert_array_equal(got[b, i, j], d < radius, err_msg=f"object {b} parts {i}, {j}")
+    assert got[0, 1, 0].any() and got[0, 1, 2].any() and not (got[0, 1, 0] & got[0, 1, 2]).any()
+    assert not got[0, 0, 2].any()                                       # cubes two apart do not meet
+    union = np.asarray(losses.contact_labels(jnp.asarray(pts), jnp.asarray(mask), radius))
+    np.testing.assert_array_equal(got.any(axis=2), union)
+
+
 def test_loss_by_hand():
     """Two parts of two points; labels [[1, 0], [0, 0]] and the second part padded: the mean of
     -log s(x) over the one contact point and of -log(1 - s(x)) over the other valid point."""
@@ -132,3 +159,84 @@ def test_contact_pooling_keeps_the_equivariance_and_reads_the_contact_logits():
     assert float(jnp.max(jnp.abs(fwd(other, pts)["rot"] - out["rot"]))) > 1e-2
     with pytest.raises(ValueError, match="contact_pool"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(cfg, contact_head=False))
+
+
+def test_pair_loss_by_hand():
+    """Three parts of two points. Part 0's point 0 meets part 1, its point 1 meets parts 1 and 2
+    (the target split in half), part 1's point 0 meets part 0; the others meet nothing and do not
+    count: the mean over the three fracture points of ``-sum_j y_j log p_j``."""
+    p = np.full((1, 3, 3, 2), 1e-9)
+    p[0, 0, 1], p[0, 0, 2] = [0.7, 0.4], [0.3, 0.6]
+    p[0, 1, 0], p[0, 1, 2] = [0.2, 0.5], [0.8, 0.5]
+    p[0, 2, 0], p[0, 2, 1] = [0.5, 0.5], [0.5, 0.5]
+    labels = np.zeros((1, 3, 3, 2), bool)
+    labels[0, 0, 1, 0] = True
+    labels[0, 0, 1, 1] = labels[0, 0, 2, 1] = True
+    labels[0, 1, 0, 0] = True
+    mask = jnp.ones((1, 3), bool)
+    want = (-np.log(0.7) - 0.5 * (np.log(0.4) + np.log(0.6)) - np.log(0.2)) / 3
+    got = float(losses.pair_contact_loss(jnp.log(jnp.asarray(p, jnp.float32)), jnp.asarray(labels), mask))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    # a padded part's points and partners do not count: pad part 2 -> only part 1's point 0 and part 0's point 0
+    labels_p = labels.copy()
+    labels_p[0, :, 2] = False
+    got_p = float(losses.pair_contact_loss(jnp.log(jnp.asarray(p, jnp.float32)), jnp.asarray(labels_p),
+                                           jnp.array([[True, True, False]])))
+    np.testing.assert_allclose(got_p, (-np.log(0.7) - np.log(0.4) - np.log(0.2)) / 3, rtol=1e-5)
+
+
+PAIR_CFG = dataclasses.replace(CFG, contact_mlp=12, pair_match=6)
+
+
+def test_pair_head_is_invariant_equivariant_in_the_parts_and_ignores_padding():
+    """``model.pair_match``: for every ordered pair of valid parts, per point, the log-probability
+    that it meets that partner (a distribution over the partners) and the pair logit. Both
+    unchanged by a uniformly random rotation and shift of every part; permuting the parts permutes
+    both part axes; a padded slot adds nothing to the valid pairs' values."""
+    params = ja.init_params(jax.random.PRNGKey(0), PAIR_CFG)
+    fwd = jax.jit(lambda pts, m: forward(params, pts, m, PAIR_CFG))
+    pts = jax.random.normal(jax.random.PRNGKey(4), (1, 4, N, 3)) * jnp.array([0.2, 0.12, 0.06])
+    mask = jnp.array([[True, True, True, False]])
+    pts = jnp.where(mask[..., None, None], pts, 0.0)
+    out = fwd(pts, mask)
+    log_p, logits = out["pair_log_p"], out["pair_logits"]
+    assert log_p.shape == logits.shape == (1, 4, 4, N)
+    valid = np.asarray(mask[:, :, None] & mask[:, None, :] & ~jnp.eye(4, dtype=bool))
+    np.testing.assert_allclose(np.asarray(jnp.sum(jnp.exp(log_p) * valid[..., None], axis=2))[0, :3], 1.0, atol=1e-5)
+    assert np.all(np.asarray(logits)[~valid] == -30.0)
+    assert float(jnp.std(log_p[0, 0, 1])) > 1e-4                              # point-wise, not a constant
+    # the pair logit is the logit of sigmoid(contact) * p
+    joint = jax.nn.sigmoid(out["contact_logits"])[:, :, None] * jnp.exp(log_p)
+    chex.assert_trees_all_close(jax.nn.sigmoid(logits)[valid], joint[valid], atol=1e-5, rtol=0)
+    tol = float32_atol(float(jnp.max(jnp.abs(log_p[valid]))), depth=8, width=N)
+    moved = pts
+    for p in range(3):
+        Q = g.random_rotation(jax.random.PRNGKey(20 + p))
+        moved = moved.at[0, p].set(moved[0, p] @ Q.T + 0.4 * jax.random.normal(jax.random.PRNGKey(30 + p), (3,)))
+    out_m = fwd(moved, mask)
+    chex.assert_trees_all_close(out_m["pair_log_p"][valid], log_p[valid], atol=tol, rtol=0)
+    chex.assert_trees_all_close(out_m["pair_logits"][valid], logits[valid], atol=tol, rtol=0)
+    perm = jnp.array([2, 0, 1, 3])
+    out_p = fwd(pts[:, perm], mask[:, perm])
+    chex.assert_trees_all_close(out_p["pair_log_p"], log_p[:, perm][:, :, perm], atol=tol, rtol=0)
+    three = fwd(pts[:, :3], mask[:, :3])                                      # the same object without the padded slot
+    chex.assert_trees_all_close(three["pair_log_p"], log_p[:, :3, :3], atol=tol, rtol=0)
+
+
+def test_the_objective_trains_the_pair_head():
+    from jax_assembly.train import objective
+    cfg = ja.Config(model=PAIR_CFG, loss=ja.config.LossConfig(contact=1.0, pair_contact=1.0, contact_radius=0.1))
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    pts = jax.random.normal(jax.random.PRNGKey(2), (2, 3, N, 3)) * 0.1
+    mask = jnp.array([[True, True, True], [True, True, False]])
+    batch = {"points": jnp.where(mask[..., None, None], pts, 0.0), "mask": mask,
+             "rot": jnp.broadcast_to(jnp.eye(3), (2, 3, 3, 3)), "trans": jnp.zeros((2, 3, 3))}
+    loss = jax.jit(lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg))
+    _, (terms, _) = loss(params)
+    assert 0.0 < float(terms["pair_contact"]) < 3.0
+    grads = jax.grad(lambda p: loss(p)[0])(params)
+    c = grads["gen"]["encoder"]["contact"]
+    assert float(jnp.max(jnp.abs(c["desc"]["w"]))) > 0 and float(jnp.abs(c["pair"]["w"][0])) > 0
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
+    with pytest.raises(ValueError, match="pair_match"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(PAIR_CFG, contact_mlp=0))

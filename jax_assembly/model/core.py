@@ -13,7 +13,7 @@ from ..config import Config, ModelConfig
 from .context import context_apply, context_init, film_apply, film_init
 from .correlation import correlate, g_proj_init, mean_of_other_parts
 from .encoder import encoder_apply, encoder_init, fa_combine, fa_encoder_branches, fa_pool, fa_readout
-from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
+from .heads import Decoder, Discriminator, pair_match_logits, pose_head_apply, pose_head_init
 from .refine import refine_poses
 
 __all__ = ["model_config", "object_stage_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
@@ -32,8 +32,9 @@ def model_config(config) -> ModelConfig:
     raise TypeError(f"expected jax_assembly Config or ModelConfig, got {type(config).__name__}")
 
 
-_STAGE_ONLY = ("contact_head", "contact_mlp", "contact_pool", "refine_iters", "refine_fraction", "refine_consensus",
-               "refine_starts", "refine_greedy", "refine_prior", "object_pose")
+_STAGE_ONLY = ("contact_head", "contact_mlp", "contact_pool", "pair_match", "refine_iters", "refine_fraction", "refine_consensus",
+               "refine_starts", "refine_greedy", "refine_prior", "refine_segments", "refine_overlap",
+               "object_pose")
 
 
 def object_stage_config(config) -> ModelConfig:
@@ -77,6 +78,11 @@ def init_params(key, config):
                          f"encoder='fa' and fa_branches='average' (got {cfg.encoder!r}, {cfg.fa_branches!r})")
     if cfg.contact_mlp and not cfg.contact_head:
         raise ValueError("model.contact_mlp is the width of the contact head's MLP: set model.contact_head=True")
+    if cfg.pair_match and not cfg.contact_mlp:
+        raise ValueError("model.pair_match reads the hidden features of the contact MLP: set model.contact_head=True "
+                         f"and model.contact_mlp > 0 (got pair_match={cfg.pair_match}, contact_mlp={cfg.contact_mlp})")
+    if cfg.pair_match < 0:
+        raise ValueError(f"model.pair_match must be >= 0; got {cfg.pair_match}")
     if cfg.contact_pool and not cfg.contact_head:
         raise ValueError("model.contact_pool pools by the contact logits of model.contact_head: set "
                          "model.contact_head=True (and a loss.contact weight that trains it)")
@@ -91,6 +97,12 @@ def init_params(key, config):
                          f"model.refine_starts > 1 (got {cfg.refine_starts})")
     if cfg.refine_prior < 0:
         raise ValueError(f"model.refine_prior must be >= 0; got {cfg.refine_prior}")
+    if cfg.refine_overlap < 0 or (cfg.refine_overlap and not cfg.refine_greedy):
+        raise ValueError("model.refine_overlap penalises the greedy assembly's pairs: it needs model.refine_greedy=True "
+                         f"and must be >= 0 (got {cfg.refine_overlap})")
+    if cfg.refine_segments < 0 or (cfg.refine_segments and not cfg.refine_greedy):
+        raise ValueError("model.refine_segments cuts the contact sets of the greedy assembly into patches: it needs "
+                         f"model.refine_greedy=True and must be >= 0 (got {cfg.refine_segments})")
     if cfg.part_context:
         clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"),
                                        ("fa_branches != 'average'", cfg.fa_branches != "average"),
@@ -222,6 +234,10 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
         F, inv = F[:, :-1], inv[:, :-1]
     elif cfg.part_context or cfg.contact_head:
         F, inv, contact = _encode_staged(gen, centred, mask, cfg)
+        if contact is not None and contact.ndim == 4:                       # model.pair_match: logits, descriptors
+            extra["pair_log_p"], extra["pair_logits"] = pair_match_logits(
+                gen["encoder"]["contact"]["pair"], contact[..., 0], contact[..., 1:], mask)
+            contact = contact[..., 0]
         if contact is not None:
             extra["contact_logits"] = contact
     else:
@@ -240,7 +256,8 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
         extra.update(rot_net=R, trans_net=trans)
         R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
                                 cfg.refine_fraction, cfg.refine_consensus, cfg.refine_starts, cfg.refine_greedy,
-                                cfg.refine_prior)
+                                cfg.refine_prior, pair_logits_BxPxPxN=extra.get("pair_logits"),
+                                segments=cfg.refine_segments, overlap=cfg.refine_overlap)
     if cfg.object_pose and refine:
         extra.update(rot_parts=R, trans_parts=trans)
         R, trans = object_pose(gen["object"], parts_BxPxNx3, mask, R, trans, cfg)

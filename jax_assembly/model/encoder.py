@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from .. import geometry, graph, vn
 from ..ops import matmul_last
+from .heads import pair_init
 
 __all__ = ["vn_encoder_init", "vn_encoder_apply", "vn_edge_backbone", "dgcnn_encoder_init", "dgcnn_encoder_apply",
            "fa_encoder_init", "fa_encoder_apply", "fa_encoder_branches", "fa_pool", "fa_readout", "fa_combine",
@@ -276,6 +277,9 @@ def fa_encoder_init(key, cfg):
         kc1, kc2 = jax.random.split(jax.random.fold_in(ks[6], 1))
         params["contact"] = dict(_dense_init(kc2, cfg.contact_mlp, 1), ln=_layer_norm_init(cfg.contact_mlp),
                                  hidden=_dense_init(kc1, w + 2 * w + 1, cfg.contact_mlp))
+        if cfg.pair_match:
+            params["contact"]["desc"] = _dense_init(jax.random.fold_in(kc1, 1), cfg.contact_mlp, cfg.pair_match, bias=False)
+            params["contact"]["pair"] = pair_init()
     elif cfg.contact_head:
         params["contact"] = _dense_init(jax.random.fold_in(ks[6], 1), w, 1)
     return params
@@ -308,12 +312,14 @@ def _fa_branch(params, X_Nx3, idx_Nxk, log_scale, contact_pool=False):
         z = _dense(h, c["hidden"]["w"][:h.shape[-1]]) + pooled @ c["hidden"]["w"][h.shape[-1]:] + c["hidden"]["b"]
         z = jax.nn.leaky_relu(_layer_norm(z, c["ln"]), 0.2)
         logit = z @ c["w"][:, 0] + c["b"][0]
+        if "desc" in c:                      # model.pair_match: the point descriptors travel with the logits
+            logit = jnp.concatenate([logit[:, None], _dense(z, c["desc"]["w"])], -1)             # N x (1 + D)
     else:
         logit = _dense(h, params["contact"]["w"])[:, 0] + params["contact"]["b"][0]
     if contact_pool:
         # model.contact_pool: the contact-weighted means of the point features and of the frame
         # coordinates (where the fracture surface lies, in this branch's frame)
-        w = jax.nn.softmax(logit)
+        w = jax.nn.softmax(logit if logit.ndim == 1 else logit[:, 0])
         pooled = jnp.concatenate([pooled, w @ h, w @ X_Nx3])
     return pooled, logit
 
@@ -322,7 +328,9 @@ def fa_pool(params, pts_Nx3, cfg):
     """The first half of :func:`fa_encoder_branches`: ``(g_DxG, frames_Dx3x3, scale,
     contact_N)``, each branch's pooled feature (after ``model.fa_mlp``), the branch frames, the
     RMS radius and, with ``model.contact_head``, every point's contact logit (the mean over the
-    branches of the contact head on its point feature: invariant; else ``None``). The mean of ``g``
+    branches of the contact head on its point feature: invariant; else ``None``; with
+    ``model.pair_match`` ``[N, 1 + D]``: the logit, then the point's descriptor, the branch mean of a
+    linear map of the contact MLP's hidden feature, also invariant). The mean of ``g``
     over the branches is invariant (a rotation permutes the branches)."""
     frames, scale = _frames(cfg, pts_Nx3)
     idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)

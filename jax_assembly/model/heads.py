@@ -229,3 +229,41 @@ class Discriminator(nn.Module):
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         g = nn.leaky_relu(nn.Dense(self.widths[-1] // 2)(g), 0.2)
         return nn.Dense(1)(g)[..., 0]
+
+
+PAIR_KEYS = 64
+"""The contact points of a part (its highest contact logits) that the pair logits match against."""
+PAIR_TEMPERATURE = 0.1
+"""Soft maximum's temperature over the cosine similarities of the pair logits."""
+
+
+def pair_init():
+    """The scale of the match scores in the softmax over partners (``model.pair_match``)."""
+    return {"w": jnp.full((1,), 10.0, jnp.float32)}
+
+
+def pair_match_logits(params, contact_BxPxN, desc_BxPxNxD, mask_BxP):
+    """Which part every point meets (``model.pair_match``): ``(log_p [B, P, P, N], logits [B, P, P,
+    N])``.
+
+    The match ``m_ij[n]`` is a soft maximum (temperature :data:`PAIR_TEMPERATURE`) over part j's
+    :data:`PAIR_KEYS` most likely contact points ``m`` of ``cos(d_i[n], d_j[m]) + log
+    sigmoid(contact_j[m])``: how well n's descriptor finds a partner among j's fracture points.
+    ``log_p[b, i, :, n]`` is the log-softmax over the other valid parts j of ``w m_ij[n]``: if point
+    n of part i is a fracture point, the part it meets (trained by :func:`losses.pair_contact_loss`);
+    ``logits`` is the logit of ``sigmoid(contact_i[n]) p_ij[n]``, that it is a fracture point *and*
+    meets j (what the greedy assembly selects by; the contact logits enter without gradient).
+    Descriptors and contact logits are invariant, so both are too; invalid pairs (padded parts,
+    ``i == j``) get ``log_p`` -inf-like (-30) and logits -30."""
+    B, P, N, _ = desc_BxPxNxD.shape
+    c = jax.lax.stop_gradient(contact_BxPxN)
+    d = desc_BxPxNxD / jnp.sqrt(jnp.sum(desc_BxPxNxD ** 2, -1, keepdims=True) + 1e-12)
+    top, idx = jax.lax.top_k(c, min(PAIR_KEYS, N))                                    # B x P x K
+    keys = jnp.take_along_axis(d, idx[..., None], axis=-2)                            # B x P x K x D
+    sim = jnp.einsum("bind,bjkd->bijnk", d, keys) / PAIR_TEMPERATURE + jax.nn.log_sigmoid(top)[:, None, :, None]
+    match = PAIR_TEMPERATURE * jax.nn.logsumexp(sim, axis=-1)                         # B x P(i) x P(j) x N
+    valid = (mask_BxP[:, :, None] & mask_BxP[:, None, :] & ~jnp.eye(P, dtype=bool)[None])[..., None]
+    log_p = jax.nn.log_softmax(jnp.where(valid, params["w"][0] * match, -1e9), axis=2)
+    log_joint = jnp.minimum(jax.nn.log_sigmoid(c)[:, :, None] + log_p, -1e-6)
+    logits = log_joint - jnp.log(-jnp.expm1(log_joint))
+    return jnp.where(valid, log_p, -30.0), jnp.where(valid, logits, -30.0)

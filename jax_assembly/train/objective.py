@@ -28,6 +28,7 @@ GENERATOR_TERMS = {
     "adv": ("adv", lambda c: losses.generator_adversarial_loss(c["score_fake"]())),
     "branch": ("branch", lambda c: losses.branch_loss(c["branch_logits"], c["winner"], c["mask"])),
     "contact": ("contact", lambda c: losses.contact_loss(c["contact_logits"], c["contact_labels"](), c["mask"])),
+    "pair_contact": ("pair_contact", lambda c: losses.pair_contact_loss(c["pair_log_p"], c["pair_labels"](), c["mask"])),
 }
 
 
@@ -63,7 +64,7 @@ def generator_loss(params, batch, key, config: Config):
     k_te, k_adv = jax.random.split(key)
     k_sym = jax.random.fold_in(key, 2)
     on = {"recon": mcfg.recon, "embed": mcfg.te, "adv": mcfg.adv, "branch": mcfg.fa_branches == "hypotheses",
-          "contact": mcfg.contact_head}
+          "contact": mcfg.contact_head, "pair_contact": bool(mcfg.pair_match)}
     weights = {name: getattr(w, field) for name, (field, _) in GENERATOR_TERMS.items() if on.get(name, True)}
     weights = {name: v for name, v in weights.items() if v}
     whole = None
@@ -96,6 +97,8 @@ def generator_loss(params, batch, key, config: Config):
         "branch_logits": out.get("branch_logits"), "winner": winner,
         "contact_logits": out.get("contact_logits"),
         "contact_labels": lambda: losses.contact_labels(gt_pts, mask, w.contact_radius),
+        "pair_log_p": out.get("pair_log_p"),
+        "pair_labels": lambda: losses.pair_contact_labels(gt_pts, mask, w.contact_radius),
         "recon": lambda: decode(params, out["inv"], mcfg),
         "score_fake": lambda: discriminate(params["disc"], aux["fake"], aux["valid"], mcfg),
     }
