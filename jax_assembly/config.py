@@ -56,8 +56,6 @@ class ModelConfig:
                                      # every part where the network put it; needs refine_starts > 1
     refine_prior: float = 0.1        # refinement search: penalty per radian of turn from the network's relative
                                      # rotations (0: the contact points alone decide)
-    refine_segments: int = 0         # greedy assembly: >1 cuts every part's contact set into this many patches (walls
-                                     # it may share with different neighbours) and registers patch against patch
     refine_overlap: float = 0.0      # greedy assembly: penalty for a pair whose registration lays the moving part's
                                      # outer surface (low contact logits) onto the other part (0 = off)
     object_pose: bool = False        # at inference, a second stage poses the union of the parts as the first placed

@@ -5,12 +5,12 @@ the true contact points (losses.contact_labels, radius 0.04) serve as logits, an
 PA* is measured after 10 rounds of ICP from the random poses (``none``), after the search part by
 part (``search``, ``refine_starts``), after the greedy pairwise assembly (``greedy``,
 ``refine_greedy``) or after the greedy assembly told which contact points meet which part
-(``neighbours``: losses.pair_contact_labels as the pair logits) or with every contact set cut into
-``--segments`` patches by geometry (``segments``), without the network prior (``prior=0``).
+(``neighbours``: losses.pair_contact_labels as the pair logits), without the network prior
+(``prior=0``); ``--overlap`` sets the greedy assembly's overlap penalty.
 
     python -u scripts/greedy_oracle.py --split val --fraction 0.2 --starts 24 --limit 24 --variants none greedy --out docs/results/together/greedy/oracle.fracture.val.json
     python -u scripts/greedy_oracle.py --split val --fraction 0.2 --starts 24 --limit 24 --variants neighbours --out docs/results/together/neighbours/oracle.fracture.val.json
-    python -u scripts/greedy_oracle.py --split val --fraction 0.2 --starts 24 --limit 24 --variants segments --segments 3 --out docs/results/together/neighbours/oracle_segments3.fracture.val.json
+    python -u scripts/greedy_oracle.py --split val --fraction 0.2 --starts 24 --limit 24 --variants greedy --overlap 1 --out docs/results/together/neighbours/oracle_overlap1.fracture.val.json
 """
 import argparse
 import json
@@ -38,17 +38,15 @@ def main():
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--variants", nargs="+", default=["none", "search", "greedy"])
     p.add_argument("--radius", type=float, default=0.04, help="contact radius of the labels")
-    p.add_argument("--segments", type=int, default=3, help="patches per contact set (variant segments)")
     p.add_argument("--overlap", type=float, default=0.0, help="the greedy assembly's overlap penalty")
     p.add_argument("--out")
     args = p.parse_args()
     ds = open_dataset(args.root, subset=args.task, split=args.split, num_points=512)
     n = len(ds) if not args.limit else min(args.limit, len(ds))
     rng = np.random.default_rng(0)
-    refine = jax.jit(refine_poses, static_argnames=("iters", "fraction", "starts", "greedy", "prior", "segments", "overlap"))
+    refine = jax.jit(refine_poses, static_argnames=("iters", "fraction", "starts", "greedy", "prior", "overlap"))
     greedy = dict(starts=args.starts, greedy=True, overlap=args.overlap)
-    kw = {"none": dict(starts=0), "search": dict(starts=args.starts), "greedy": greedy, "neighbours": greedy,
-          "segments": dict(greedy, segments=args.segments)}
+    kw = {"none": dict(starts=0), "search": dict(starts=args.starts), "greedy": greedy, "neighbours": greedy}
     sums = {v: [] for v in args.variants}
     times = {v: 0.0 for v in args.variants}
     for lo in range(0, n, args.batch):
@@ -74,7 +72,7 @@ def main():
     print(json.dumps(rows, indent=1))
     if args.out:
         json.dump({"task": args.task, "split": args.split, "samples": n, "starts": args.starts,
-                   "fraction": args.fraction, "radius": args.radius, "segments": args.segments, "overlap": args.overlap, "iters": 10, "rows": rows}, open(args.out, "w"), indent=1)
+                   "fraction": args.fraction, "radius": args.radius, "overlap": args.overlap, "iters": 10, "rows": rows}, open(args.out, "w"), indent=1)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from jax_assembly import geometry as g
 from jax_assembly import losses, metrics
 from jax_assembly.config import ModelConfig
 from jax_assembly.model import forward
-from jax_assembly.model.refine import _segment_sets, refine_poses, rigid_fit, start_rotations
+from jax_assembly.model.refine import refine_poses, rigid_fit, start_rotations
 
 
 def test_rigid_fit_recovers_a_random_motion_and_matches_scipy():
@@ -184,62 +184,19 @@ def test_greedy_assembly_registers_pieces_from_poses_that_know_nothing():
     assert pa[True] >= 0.6, pa
 
 
-def _corner_piece(N, seed):
-    """A unit-ish block's surface sampled with N points: its faces x = 0 and y = 0 are the contact
-    set (two walls a quarter turn apart that meet along an edge), the others not."""
-    rng = np.random.default_rng(seed)
-    faces = rng.integers(0, 6, N)
-    q = rng.uniform(0.0, 0.5, (N, 3))
-    axis, side = faces % 3, faces // 3
-    q[np.arange(N), axis] = np.where(side == 0, 0.0, 0.5)
-    contact = (side == 0) & (axis < 2)
-    return q.astype(np.float32), contact, axis
-
-
-def test_segments_split_a_corner_into_its_two_walls_whatever_the_rotation():
-    """The contact set of a block's corner (two perpendicular walls): two patches by
-    :func:`_segment_sets` are the two walls, up to the few points on the shared edge; a uniformly
-    random rotation and shift of the part turn the patches with it (the same points, in the same
-    order)."""
-    N = 300
-    pts, contact, axis = _corner_piece(N, seed=3)
-    idx = np.flatnonzero(contact)
-    k = len(idx)
-    run = jax.jit(_segment_sets, static_argnums=3)
-    w = jnp.ones((1, 1, k), jnp.float32)
-    got = {}
-    for trial in range(3):
-        Q = np.asarray(g.random_rotation(jax.random.PRNGKey(trial)))
-        x = pts @ Q.T + np.float32(0.3) * trial
-        sets, ws = run(jnp.asarray(x[None, None]), jnp.asarray(x[idx][None, None]), w, 2)
-        assert sets.shape == (1, 2, k, 3) and ws.shape == (1, 2, k)
-        back = (np.asarray(sets[0]) - np.float32(0.3) * trial) @ Q                     # the input frame
-        members = [np.flatnonzero(ws[0, a] > 0) for a in range(2)]
-        walls = [np.argmin(np.abs(back[a][m]), axis=-1) for a, m in enumerate(members)]  # 0: x = 0 wall, 1: y = 0
-        for a in range(2):
-            wall = np.bincount(walls[a], minlength=3).argmax()
-            assert np.mean(walls[a] == wall) > 0.9, (trial, a, np.bincount(walls[a]))
-        assert {np.bincount(walls[a], minlength=3).argmax() for a in range(2)} == {0, 1}
-        got[trial] = [np.sort(np.round(back[a][m], 4), axis=0) for a, m in enumerate(members)]
-    for trial in (1, 2):
-        for a in range(2):
-            np.testing.assert_allclose(got[trial][a], got[0][a], atol=2e-3)
-
-
 CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
                   head_trans="vector", vn_head_channels=(8, 4), head_hidden=16, recon=False, adv=False, te=False,
                   contact_head=True, refine_iters=4, refine_fraction=1.0, refine_consensus=True)
 
 
 @pytest.mark.parametrize("starts,greedy,extra", [
-    (0, False, {}), (6, False, {}), (6, True, {}),
-    (6, True, dict(contact_mlp=8, pair_match=4)), (6, True, dict(refine_overlap=1.0))],
-    ids=["icp", "search", "greedy", "greedy-pairs", "greedy-overlap"])
+    (0, False, {}), (6, False, {}), (6, True, {}), (6, True, dict(contact_mlp=8, pair_match=4, refine_overlap=1.0))],
+    ids=["icp", "search", "greedy", "greedy-pairs-overlap"])
 def test_refined_assembly_keeps_the_contract(starts, greedy, extra):
     """Every part moved by its own uniformly random rotation and shift: the refined assembly is
     unchanged; the parts' order does not matter; training sees the network's own poses. Without
-    the search over starts, with it, with the greedy assembly, with the greedy assembly on the
-    pair head's sets (``model.pair_match``) and with its overlap penalty."""
+    the search over starts, with it, with the greedy assembly, and with the greedy assembly on the
+    pair head's sets (``model.pair_match``) with its overlap penalty."""
     cfg = dataclasses.replace(CFG, refine_starts=starts, refine_greedy=greedy, **extra)
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))

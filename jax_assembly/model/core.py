@@ -33,7 +33,7 @@ def model_config(config) -> ModelConfig:
 
 
 _STAGE_ONLY = ("contact_head", "contact_mlp", "contact_pool", "pair_match", "refine_iters", "refine_fraction", "refine_consensus",
-               "refine_starts", "refine_greedy", "refine_prior", "refine_segments", "refine_overlap",
+               "refine_starts", "refine_greedy", "refine_prior", "refine_overlap",
                "object_pose")
 
 
@@ -100,9 +100,6 @@ def init_params(key, config):
     if cfg.refine_overlap < 0 or (cfg.refine_overlap and not cfg.refine_greedy):
         raise ValueError("model.refine_overlap penalises the greedy assembly's pairs: it needs model.refine_greedy=True "
                          f"and must be >= 0 (got {cfg.refine_overlap})")
-    if cfg.refine_segments < 0 or (cfg.refine_segments and not cfg.refine_greedy):
-        raise ValueError("model.refine_segments cuts the contact sets of the greedy assembly into patches: it needs "
-                         f"model.refine_greedy=True and must be >= 0 (got {cfg.refine_segments})")
     if cfg.part_context:
         clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"),
                                        ("fa_branches != 'average'", cfg.fa_branches != "average"),
@@ -257,7 +254,7 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
         R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
                                 cfg.refine_fraction, cfg.refine_consensus, cfg.refine_starts, cfg.refine_greedy,
                                 cfg.refine_prior, pair_logits_BxPxPxN=extra.get("pair_logits"),
-                                segments=cfg.refine_segments, overlap=cfg.refine_overlap)
+                                overlap=cfg.refine_overlap)
     if cfg.object_pose and refine:
         extra.update(rot_parts=R, trans_parts=trans)
         R, trans = object_pose(gen["object"], parts_BxPxNx3, mask, R, trans, cfg)

@@ -79,7 +79,7 @@ start rotation is tried from ``ANCHORS ** 2`` offsets)."""
 
 def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPxN, iters: int,
                  fraction: float = 0.15, consensus: bool = False, starts: int = 0, greedy: bool = False,
-                 prior: float = PRIOR, pair_logits_BxPxPxN=None, segments: int = 0, overlap: float = 0.0):
+                 prior: float = PRIOR, pair_logits_BxPxPxN=None, overlap: float = 0.0):
     """The poses after ``iters`` rounds of ICP between the parts' contact sets (see the module
     docstring); ``fraction`` of every part's points form its contact set. Returns
     ``(rot, trans)``; padded parts keep theirs, and so does the anchor unless ``consensus``:
@@ -106,11 +106,7 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     say how likely point n of part i meets part j: each pair is then registered by its own
     sets, the ``fraction`` of i's points with the highest logits for j against those of j for
     i, instead of the parts' whole contact sets (a piece with several neighbours meets each
-    with a different part of its fracture surface). ``segments > 1`` (greedy only, without pair
-    logits) guesses that split from geometry instead: every part's contact set is cut into that
-    many patches (:func:`_segment_sets`: k-means on the points' positions and surface
-    orientations), and every patch of part i is registered against every patch of part j; the
-    pair keeps its best-meeting patches. ``overlap > 0`` (greedy only) also penalises a pair's
+    with a different part of its fracture surface). ``overlap > 0`` (greedy only) also penalises a pair's
     registration by that weight times the share of the moving part's outer surface (:data:`BODY`
     of its points, weighted by ``1 - sigmoid(logit)``) that ends within about
     :data:`OVERLAP_SCALE` of the other part's points: outer surfaces do not touch in an assembly."""
@@ -149,25 +145,19 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
 
     R, t = rot_BxPx3x3, trans_BxPx3
     if starts > 1 and greedy:
-        owner = np.arange(P)
         if pair_logits_BxPxPxN is not None:                                              # a set for every partner
             top_ij, idx_ij = jax.lax.top_k(pair_logits_BxPxPxN, k)                      # B x P x P x k
             pair_src = jnp.take_along_axis(points_BxPxNx3[:, :, None], idx_ij[..., None], axis=-2)
             pair_w = jax.nn.sigmoid(top_ij) * (mask[:, :, None] & mask[:, None, :])[..., None]
-        else:
-            sets, w = src, prob
-            if segments > 1:                                                             # the parts' patches
-                sets, w = _segment_sets(points_BxPxNx3, src, prob, segments)             # B x P*S x k' x 3
-                owner = np.repeat(np.arange(P), segments)
-            V, kv = sets.shape[1], sets.shape[2]
-            pair_src = jnp.broadcast_to(sets[:, :, None], (B, V, V, kv, 3))              # every pair: the whole set
-            pair_w = jnp.broadcast_to(w[:, :, None], (B, V, V, kv))
+        else:                                                                            # every pair: the whole set
+            pair_src = jnp.broadcast_to(src[:, :, None], (B, P, P, k, 3))
+            pair_w = jnp.broadcast_to(prob[:, :, None], (B, P, P, k))
         body = None
         if overlap > 0:
             stride = max(1, N // BODY)
             bidx = jnp.arange(0, stride * min(BODY, N), stride)
             body = (points_BxPxNx3[:, :, bidx], 1.0 - jax.nn.sigmoid(logits_BxPxN[:, :, bidx]), points_BxPxNx3)
-        R, t = _pairwise_assembly(pair_src, pair_w, owner, mask, anchor, R, t, iters, starts, prior, body=body,
+        R, t = _pairwise_assembly(pair_src, pair_w, mask, anchor, R, t, iters, starts, prior, body=body,
                                   overlap=overlap)
     elif starts > 1:
         mu = jnp.sum(prob[..., None] * src, axis=-2) / jnp.maximum(jnp.sum(prob, -1), 1e-12)[..., None]   # B x P x 3
@@ -209,58 +199,6 @@ OVERLAP_SCALE = 0.02
 """Distance scale of the overlap term (``exp(-d^2 / (2 OVERLAP_SCALE^2))``)."""
 
 
-NORMAL_NEIGHBOURS = 16
-"""Points of the whole part whose spread gives a contact point's surface orientation."""
-SEGMENT_SCALES = (0.2, 0.5)
-"""k-means scales of :func:`_segment_sets`: of positions (objects have unit size) and of the
-surface orientations' ``n n^T`` (a quarter turn apart: ``|n n^T - m m^T| = 1.41``)."""
-
-
-def _segment_sets(points_BxPxNx3, src_BxPxkx3, w_BxPxk, count, rounds=10):
-    """Every part's contact set cut into ``count`` patches: ``(src [B, P * count, k', 3],
-    w [B, P * count, k'])``, patch ``a`` of part ``i`` at ``i * count + a`` with its ``k' =
-    ceil(2 k / count)`` heaviest members (weights ``w`` inside the patch, 0 outside).
-
-    A contact point's surface orientation is the least-spread axis of its
-    :data:`NORMAL_NEIGHBOURS` nearest points of the whole part, kept as ``n n^T`` (no sign);
-    ``rounds`` of weighted k-means on ``(x / 0.2, n n^T / 0.5)`` (:data:`SEGMENT_SCALES`) from
-    farthest-point seeds (the first the heaviest point farthest from the contact centroid)
-    split the set: the walls a fracture piece shares with different neighbours lie apart or
-    face other ways. Distances only, so the patches turn with the part."""
-    B, P, k, _ = src_BxPxkx3.shape
-    nbr = jax.lax.top_k(-g.pairwise_sq_dists(src_BxPxkx3, points_BxPxNx3), NORMAL_NEIGHBOURS)[1]   # B x P x k x m
-    near = jnp.take_along_axis(points_BxPxNx3[:, :, None], nbr[..., None], axis=-2)                 # B x P x k x m x 3
-    near = near - jnp.mean(near, axis=-2, keepdims=True)
-    normal = jnp.linalg.eigh(jnp.einsum("...mi,...mj->...ij", near, near))[1][..., 0]              # B x P x k x 3
-    sp, sn = SEGMENT_SCALES
-    feat = jnp.concatenate([src_BxPxkx3 / sp, (normal[..., :, None] * normal[..., None, :]).reshape(B, P, k, 9) / sn], -1)
-    w = w_BxPxk
-    heavy = (w >= 0.5) | ~jnp.any(w >= 0.5, -1, keepdims=True)
-    mu = jnp.einsum("bpk,bpkd->bpd", w, feat) / jnp.maximum(jnp.sum(w, -1), 1e-12)[..., None]
-    d = jnp.sum((feat - mu[..., None, :]) ** 2, -1)                        # from the centroid, then from the seeds
-    centres = []
-    for _ in range(count):                                                   # farthest-point seeds
-        n = jnp.argmax(jnp.where(heavy, d, -1.0), -1)
-        c = jnp.take_along_axis(feat, n[..., None, None], axis=-2)[..., 0, :]
-        to_c = jnp.sum((feat - c[..., None, :]) ** 2, -1)
-        d = to_c if not centres else jnp.minimum(d, to_c)
-        centres.append(c)
-    C = jnp.stack(centres, axis=-2)                                          # B x P x S x F
-
-    def lloyd(_, C):
-        member = jax.nn.one_hot(jnp.argmin(g.pairwise_sq_dists(feat, C), -1), count, axis=-2) * w[..., None, :]
-        tot = jnp.sum(member, -1, keepdims=True)                             # B x P x S x 1
-        new = jnp.einsum("bpsk,bpkd->bpsd", member, feat) / jnp.maximum(tot, 1e-12)
-        return jnp.where(tot > 0, new, C)
-
-    C = jax.lax.fori_loop(0, rounds, lloyd, C)
-    member = jax.nn.one_hot(jnp.argmin(g.pairwise_sq_dists(feat, C), -1), count, axis=-2) * w[..., None, :]  # B x P x S x k
-    kk = min(k, -(-2 * k // count))
-    top, idx = jax.lax.top_k(member, kk)                                     # B x P x S x k'
-    pts = jnp.take_along_axis(src_BxPxkx3[:, :, None], idx[..., None], axis=-2)
-    return pts.reshape(B, P * count, kk, 3), top.reshape(B, P * count, kk)
-
-
 def _spread_points(x_BxPxkx3, w_BxPxk, mu_BxPx3, count):
     """``[B, P, count, 3]``: the contact centroid, then ``count - 1`` contact points spread over the
     set (farthest-point order from the centroid, points of contact weight below 0.5 skipped
@@ -278,8 +216,8 @@ def _spread_points(x_BxPxkx3, w_BxPxk, mu_BxPx3, count):
     return jnp.stack(picked, axis=-2)
 
 
-def _pairwise_assembly(pair_src_BxVxVxkx3, pair_w_BxVxVxk, owner_V, mask_BxP, anchor_B, R, t, iters, starts,
-                       prior, anchors=ANCHORS, body=None, overlap=0.0):
+def _pairwise_assembly(pair_src_BxPxPxkx3, pair_w_BxPxPxk, mask_BxP, anchor_B, R, t, iters, starts, prior,
+                       anchors=ANCHORS, body=None, overlap=0.0):
     """The greedy assembly of :func:`refine_poses`. ``pair_src[b, i, j]`` are the points (input
     frame of part i) with which part i meets part j, ``pair_w[b, i, j]`` their weights: the part's
     whole contact set for every j in :func:`refine_poses`, or per neighbour where it is known
@@ -292,23 +230,18 @@ def _pairwise_assembly(pair_src_BxVxVxkx3, pair_w_BxVxVxk, owner_V, mask_BxP, an
        result meets best is kept, as the motion ``M_ij`` and its score ``s_ij``: the weight of
        both sets that finds a partner within ``MATCH`` (both ways, per unit weight of a set),
        less ``prior`` per radian of ``M_ij``'s turn (the turn away from the poses' relative
-       rotation);
+       rotation), and with ``body = (points [B, P, M, 3], weights [B, P, M], all points [B, P, N,
+       3])`` less ``overlap`` times the weighted share of i's ``M`` outer points that end within
+       about :data:`OVERLAP_SCALE` of j's points;
     2. the assembly grows from the anchor (motion identity): in every round the unplaced part i
        and placed part j with the highest ``s_ij`` are joined, ``M_i = M_j M_ij``.
 
-    The sets may belong to patches of the parts instead (``owner_V[v]``: the part of set v, a
-    static array; ``arange(P)`` for the parts themselves): then every pair of patches of two
-    different parts is registered, and the pair of parts keeps its best-scored patches' motion.
-
     Returns the poses moved by the ``M_i``. Everything acts on posed points, so rotating or
     shifting an input part changes nothing, and the choice goes by scores, not slots."""
-    B, V, _, k, _ = pair_src_BxVxVxkx3.shape
-    P = mask_BxP.shape[1]
-    owner = np.asarray(owner_V)
-    segs = V // P
-    mov = jnp.einsum("bpij,bpqkj->bpqki", R[:, owner], pair_src_BxVxVxkx3) + t[:, owner, None, None]   # v's set for u, posed
+    B, P, _, k, _ = pair_src_BxPxPxkx3.shape
+    mov = jnp.einsum("bpij,bpqkj->bpqki", R, pair_src_BxPxPxkx3) + t[:, :, None, None]       # i's set for j, posed
     fix = jnp.swapaxes(mov, 1, 2)                                                            # j's set for i
-    pm = pair_w_BxVxVxk
+    pm = pair_w_BxPxPxk
     pf = jnp.swapaxes(pm, 1, 2)
     log_pf = jnp.log(jnp.maximum(pf, 1e-12))
     eye = jnp.eye(3, dtype=mov.dtype)
@@ -325,15 +258,15 @@ def _pairwise_assembly(pair_src_BxVxVxkx3, pair_w_BxVxVxk, owner_V, mask_BxP, an
     if body is not None:                   # the moving part's outer points, the other part's points (posed)
         b_pts, b_w, full = body
         b_mov = jnp.einsum("bpij,bpmj->bpmi", R, b_pts) + t[:, :, None]
-        b_mov = jnp.broadcast_to(b_mov[:, owner, None], (B, V, V) + b_mov.shape[2:])      # B x V x V x M x 3
-        b_w = jnp.broadcast_to(b_w[:, owner, None], (B, V, V, b_w.shape[-1]))
+        b_mov = jnp.broadcast_to(b_mov[:, :, None], (B, P, P) + b_mov.shape[2:])           # B x P x P x M x 3
+        b_w = jnp.broadcast_to(b_w[:, :, None], (B, P, P, b_w.shape[-1]))
         full = jnp.einsum("bpij,bpnj->bpni", R, full) + t[:, :, None]
-        full = jnp.broadcast_to(full[:, None, owner], (B, V, V) + full.shape[2:])         # B x V x V x N x 3
+        full = jnp.broadcast_to(full[:, None], (B, P, P) + full.shape[2:])                 # B x P x P x N x 3
 
     def one_start(start):
         Q, a, c = start
-        R0 = jnp.broadcast_to(Q, (B, V, V, 3, 3))
-        t0 = anc_fix[:, :, :, c] - jnp.einsum("ij,bpqj->bpqi", Q, anc_mov[:, :, :, a])        # B x V x V x 3
+        R0 = jnp.broadcast_to(Q, (B, P, P, 3, 3))
+        t0 = anc_fix[:, :, :, c] - jnp.einsum("ij,bpqj->bpqi", Q, anc_mov[:, :, :, a])        # B x P x P x 3
 
         def step(_, M):
             x = apply(M, mov)
@@ -359,21 +292,13 @@ def _pairwise_assembly(pair_src_BxVxVxkx3, pair_w_BxVxVxk, owner_V, mask_BxP, an
     Qs = jnp.asarray(start_rotations(starts), mov.dtype)
     combos = (jnp.repeat(Qs, T * T, axis=0), jnp.tile(jnp.repeat(jnp.arange(T), T), starts),
               jnp.tile(jnp.arange(T), starts * T))
-    Ms, score = jax.lax.map(one_start, combos)                                               # S T T x B x V x V
-    best = jnp.argmax(score, axis=0)                                                         # B x V x V
-    M_R = jnp.take_along_axis(Ms[0], best[None, ..., None, None], axis=0)[0]                 # B x V x V x 3 x 3
+    Ms, score = jax.lax.map(one_start, combos)                                               # S T T x B x P x P
+    best = jnp.argmax(score, axis=0)                                                         # B x P x P
+    M_R = jnp.take_along_axis(Ms[0], best[None, ..., None, None], axis=0)[0]                 # B x P x P x 3 x 3
     M_t = jnp.take_along_axis(Ms[1], best[None, ..., None], axis=0)[0]
-    s_vu = jnp.max(score, axis=0)
-    if segs > 1:                           # sets of patches, part by part: v = i * segs + a
-        s_vu = jnp.where(jnp.asarray(owner[:, None] != owner[None, :])[None], s_vu, -jnp.inf)
-        by_part = lambda x: jnp.moveaxis(x.reshape((B, P, segs, P, segs) + x.shape[3:]), 2, 3).reshape(
-            (B, P, P, segs * segs) + x.shape[3:])
-        pick = jnp.argmax(by_part(s_vu), axis=-1)                                            # B x P x P
-        s_vu = jnp.max(by_part(s_vu), axis=-1)
-        M_R = jnp.take_along_axis(by_part(M_R), pick[..., None, None, None], axis=3)[:, :, :, 0]
-        M_t = jnp.take_along_axis(by_part(M_t), pick[..., None, None], axis=3)[:, :, :, 0]
+    s_ij = jnp.max(score, axis=0)
     valid = mask_BxP[:, :, None] & mask_BxP[:, None, :] & ~jnp.eye(P, dtype=bool)[None]
-    s_ij = jnp.where(valid & jnp.isfinite(s_vu), s_vu, -jnp.inf)
+    s_ij = jnp.where(valid, s_ij, -jnp.inf)
 
     placed0 = mask_BxP & (jnp.arange(P)[None] == anchor_B[:, None])
     G_R0 = jnp.broadcast_to(eye, (B, P, 3, 3))
