@@ -125,15 +125,18 @@ def mating_object() -> Config:
     """The object-pose stage of mating (``model.object_pose``): the recipe trained on whole
     assembled objects (``data.whole_object``: one part of 1024 points, 512 per piece, as the
     two posed pieces give it), warm-started from the shipped ``mating`` model. At inference it
-    poses the union of the parts as a first stage placed them (the contact refinement of
-    ``mating_contact``), so the assembly's orientation comes from the whole object instead of
+    poses the union of the parts as a first stage placed them (``mating_contact``'s network and
+    contact refinement), so the assembly's orientation comes from the whole object instead of
     its largest part; ``scripts/attach_object_pose.py`` joins the two into one checkpoint.
 
     Expected: 10000 steps (batch 8 objects) on 2 cores, about 75 minutes at 0.38 s per step
     (and the ``mating`` data): whole-object validation PA 46.4 -> 74.3 %. Joined to the shipped
-    ``mating_contact`` it is the shipped ``mating_object``: generator 1.3's test split PA 25.06 %
-    (``mating_contact``: 21.70 %), PA* 55.26 %; docs/results/together/object/,
-    docs/research/together.md ("A pose for the assembled object")."""
+    ``mating_contact`` with ``model.refine_greedy=True model.refine_overlap=1.0`` (the greedy
+    pairwise assembly with its overlap penalty instead of the search part by part) it is the
+    shipped ``mating_object``: generator 1.3's test split PA 27.29 % (``mating_contact``:
+    21.70 %), PA* 62.64 % (with the search: 25.06 / 55.26 %); docs/results/together/neighbours/,
+    docs/research/together.md ("A pose for the assembled object", "Which neighbour a point
+    meets")."""
     c = _replace(mating(), data=dict(whole_object=True, num_points=1024),
                  train=dict(steps=OBJECT_STEPS, lr=3e-4, eval_every=2000, ckpt_every=500, init_from="mating"))
     return dataclasses.replace(c, name="mating_object")

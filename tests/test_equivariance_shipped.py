@@ -34,9 +34,10 @@ did, the worst by 0.12); the frame-free network: median 2.8.
 parts: its PCA frame (the tolerance takes the smaller of the part's and the union's gap) and its
 kNN graph, built on points that carry the first stage's differences (about 1e-4: the
 refinement's), so its graph can change where a part's own cannot. Objects whose union graph
-changed are reported and left out like parts whose graph changed: 1 of the 28 stored objects
-(a Table, error 7.5e-3), 4 of the 8 squeezed ones (largest 3.6e-2); the others: at most 7.9e-4
-(stored), 9.1e-5 (squeezed).
+changed are reported and left out like parts whose graph changed. With its shipped greedy
+assembly (about a second per sample) it is checked on one stored sample per category: 1 of
+those 14 objects changed its union graph (error 1.6e-3), 3 of the 8 squeezed ones (largest
+4.9e-2); the others: at most 5.2e-5 (stored), 1.4e-4 (squeezed).
 """
 import dataclasses
 import os
@@ -53,7 +54,7 @@ from jax_assembly import graph
 from jax_assembly.pretrained import pretrained_path
 from jax_assembly.testing import FLOAT32_EPS as EPS, float32_atol
 
-NAMES = ("mating", "fracture", "mating_object")   # mating_object runs mating_contact's network, refinement and search first
+NAMES = ("mating", "fracture", "mating_object")   # mating_object runs mating_contact's network and the greedy assembly first
 DEPTH = 8  # centring, covariance and eigh, two edge convolutions, the point layer, pooling, read-out, the SVD head
 
 
@@ -159,7 +160,10 @@ def _check(name, what, params, config, pts, mask, seed):
 
 def test_shipped_weights_are_equivariant_on_the_stored_samples(shipped):
     name, params, config, s = shipped
-    gap, rot = _check(name, "stored samples", params, config, s["points"], s["mask"], seed=0)
+    # mating_object's greedy assembly costs about a second per sample, run twice: one stored sample
+    # of each category (every other one) instead of both
+    pick = slice(None, None, 2) if config.model.refine_greedy else slice(None)
+    gap, rot = _check(name, "stored samples", params, config, s["points"][pick], s["mask"][pick], seed=0)
     assert (gap < 0.05).sum() >= 3, "the stored samples hold parts with nearly equal eigenvalues"
 
 

@@ -281,8 +281,9 @@ def test_shipped_contact_model_assembles_parts_relative_to_each_other():
 
 
 def test_shipped_object_model_poses_whole_objects_and_keeps_the_contact_stage():
-    """``mating_object``: its first stage is the shipped ``mating_contact`` (same parameters, same
-    refinement and search); its object model, on the 28 stored test samples assembled by their
+    """``mating_object``: its first stage is the shipped ``mating_contact`` (same parameters and
+    refinement settings; the parts placed by the greedy assembly with its overlap penalty instead
+    of the search part by part); its object model, on the 28 stored test samples assembled by their
     ground truth (1024 points, 512 per piece) and turned by Haar-random rotations, places the
     whole object (PA of the one part) far more often than ``mating``'s network does on the same
     clouds, the weights it was warm-started from (75.0 % against 42.9 % here; on the validation
@@ -297,7 +298,10 @@ def test_shipped_object_model_poses_whole_objects_and_keeps_the_contact_stage():
     params, config = ja.load_checkpoint("mating_object")
     first, first_config = ja.load_checkpoint("mating_contact")
     assert config.model.object_pose
-    assert dataclasses.replace(config.model, object_pose=False) == first_config.model
+    # the first stage's network and refinement settings, grown pair by pair with the overlap penalty
+    # (model.refine_greedy, model.refine_overlap) where mating_contact searches part by part
+    assert config.model.refine_greedy and config.model.refine_overlap == 1.0 and not first_config.model.refine_greedy
+    assert dataclasses.replace(config.model, object_pose=False, refine_greedy=False, refine_overlap=0.0) == first_config.model
     for key in ("encoder", "head"):
         for a, b in zip(jax.tree_util.tree_leaves(params["gen"][key]), jax.tree_util.tree_leaves(first["gen"][key])):
             np.testing.assert_array_equal(a, b)
