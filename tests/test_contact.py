@@ -106,15 +106,22 @@ def test_contact_logits_are_invariant_to_the_part_pose(head):
     chex.assert_trees_all_close(fwd(pts.at[0, 0].set(pts[0, 0, perm]), mask)[0, 0], ref[0, 0, perm], atol=tol, rtol=0)
 
 
-def test_the_objective_trains_the_head():
+def _objective(cfg):
+    """Initial parameters, a batch of 2 objects (one with a padded slot) in their true poses, and
+    the jitted generator loss of ``cfg`` on it."""
     from jax_assembly.train import objective
-    cfg = ja.Config(model=CFG, loss=ja.config.LossConfig(contact=1.0, contact_radius=0.1))
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     pts = jax.random.normal(jax.random.PRNGKey(2), (2, 3, N, 3)) * 0.1
     mask = jnp.array([[True, True, True], [True, True, False]])
     batch = {"points": jnp.where(mask[..., None, None], pts, 0.0), "mask": mask,
              "rot": jnp.broadcast_to(jnp.eye(3), (2, 3, 3, 3)), "trans": jnp.zeros((2, 3, 3))}
-    loss = jax.jit(lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg))
+    return params, batch, mask, jax.jit(lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg))
+
+
+def test_the_objective_trains_the_head():
+    from jax_assembly.train import objective
+    cfg = ja.Config(model=CFG, loss=ja.config.LossConfig(contact=1.0, contact_radius=0.1))
+    params, batch, mask, loss = _objective(cfg)
     total, (terms, _) = loss(params)
     assert "contact" in terms and 0.3 < float(terms["contact"]) < 2.0
     grads = jax.grad(lambda p: loss(p)[0])(params)
@@ -224,14 +231,8 @@ def test_pair_head_is_invariant_equivariant_in_the_parts_and_ignores_padding():
 
 
 def test_the_objective_trains_the_pair_head():
-    from jax_assembly.train import objective
     cfg = ja.Config(model=PAIR_CFG, loss=ja.config.LossConfig(contact=1.0, pair_contact=1.0, contact_radius=0.1))
-    params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    pts = jax.random.normal(jax.random.PRNGKey(2), (2, 3, N, 3)) * 0.1
-    mask = jnp.array([[True, True, True], [True, True, False]])
-    batch = {"points": jnp.where(mask[..., None, None], pts, 0.0), "mask": mask,
-             "rot": jnp.broadcast_to(jnp.eye(3), (2, 3, 3, 3)), "trans": jnp.zeros((2, 3, 3))}
-    loss = jax.jit(lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg))
+    params, _, _, loss = _objective(cfg)
     _, (terms, _) = loss(params)
     assert 0.0 < float(terms["pair_contact"]) < 3.0
     grads = jax.grad(lambda p: loss(p)[0])(params)
