@@ -30,14 +30,19 @@ squeezed to gaps 1e-2 / 3e-3, at most 8.3e-4 (both models), against tolerances o
 0.16 there; no part changed its kNN graph (on the generator-1.2 samples 2 of 56 mating parts
 did, the worst by 0.12); the frame-free network: median 2.8.
 
-``mating_object`` (``mating_contact`` then the object stage) also reads the union of the posed
-parts: its PCA frame (the tolerance takes the smaller of the part's and the union's gap) and its
-kNN graph, built on points that carry the first stage's differences (about 1e-4: the
-refinement's), so its graph can change where a part's own cannot. Objects whose union graph
-changed are reported and left out like parts whose graph changed. With its shipped greedy
-assembly (about a second per sample) it is checked on one stored sample per category: 1 of
-those 14 objects changed its union graph (error 1.6e-3), 3 of the 8 squeezed ones (largest
-4.9e-2); the others: at most 5.2e-5 (stored), 1.4e-4 (squeezed).
+``mating_object`` (``mating_contact``'s network, then the greedy assembly of the parts by their
+contact points and the object stage) is checked in two steps. Its network (the poses before
+the geometric solve, ``forward(..., refine=False)``) is held to the tolerance above. The greedy
+assembly and the object stage make discrete choices (the top contact points, the best of 48
+starts per pair, the union's kNN graph) that a rounding-sized difference can flip: on the
+reference input, moving the points by 4 float32 roundings changed the final rotations by up
+to 7.7e-2 while every part's chamfer to the unmoved assembly stayed below 3.0e-4. So the final
+poses are held to the part-accuracy threshold: each part's points, assembled from the turned
+input and from the original one, lie within chamfer 1e-2 of each other (the metric's "same
+placement"; measured: at most 3.8e-7 on the stored samples, 6.6e-5 on the squeezed ones). A
+broken contract moves them far more: an object stage that reads the parts' unposed input
+instead of their assembly gives a chamfer of 2.1. With its greedy assembly (about a second per
+sample) the final poses are checked on one stored sample per category.
 """
 import dataclasses
 import os
@@ -50,7 +55,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import jax_assembly as ja
-from jax_assembly import graph
+from jax_assembly import geometry, graph
 from jax_assembly.pretrained import pretrained_path
 from jax_assembly.testing import FLOAT32_EPS as EPS, float32_atol
 
@@ -90,11 +95,22 @@ def _relative_gap(pts):
     return np.min(np.diff(w, axis=-1), axis=-1) / np.maximum(w[..., -1], 1e-30)
 
 
-def _errors(params, config, pts, mask, Q, moved):
+def _solves(config) -> bool:
+    """Whether ``ja.assemble`` moves the network's poses further (geometric solve, object stage)."""
+    return bool(config.model.refine_iters or config.model.object_pose)
+
+
+def _network_poses(params, pts, mask, config):
+    """The network's own poses, before any geometric solve or object stage."""
+    out = jax.jit(lambda p, x, m: ja.forward(p, x, m, config, refine=False))(params, jnp.asarray(pts), jnp.asarray(mask))
+    return out["rot"], out["trans"]
+
+
+def _errors(params, config, pts, mask, Q, moved, poses=ja.assemble):
     """Per part: ``|R' Q - R|_F`` and the RMS change of its assembled points, both float64; and the
-    assembled points of both runs."""
-    R, t = (np.asarray(a, np.float64) for a in ja.assemble(params, pts, mask, config))
-    R2, t2 = (np.asarray(a, np.float64) for a in ja.assemble(params, moved, mask, config))
+    assembled points of both runs. ``poses``: ``ja.assemble`` or :func:`_network_poses`."""
+    R, t = (np.asarray(a, np.float64) for a in poses(params, pts, mask, config))
+    R2, t2 = (np.asarray(a, np.float64) for a in poses(params, moved, mask, config))
     chex.assert_shape([R, R2], pts.shape[:2] + (3, 3))
     rot = np.linalg.norm(R2 @ Q - R, axis=(-1, -2))
     a = np.einsum("bpij,bpnj->bpni", R, pts) + t[:, :, None]
@@ -122,30 +138,22 @@ def _report(name, what, gap, rot, same_graph):
         print(f"  changed graph: max {rot[~same_graph].max():.2e}")
 
 
-def _check(name, what, params, config, pts, mask, seed):
+def _check(name, what, params, config, pts, mask, seed, final=slice(None)):
+    """The contract for every valid part: the network's poses to the float32 tolerance (parts
+    whose kNN graph changed are counted, not held to it); for a model with a geometric solve
+    or an object stage, its final poses to the part-accuracy threshold, on the samples
+    ``final`` picks. Returns the gaps and pose errors of the network's poses on the parts held
+    to the tolerance."""
+    from jax_assembly.metrics import PA_THRESHOLD
     Q, moved = _move_every_part(pts, seed)
-    rot, pt, assembled, assembled_moved = _errors(params, config, pts, mask, Q, moved)
+    solves = _solves(config)
+    rot, pt, assembled, assembled_moved = _errors(params, config, pts, mask, Q, moved,
+                                                  _network_poses if solves else ja.assemble)
     k = config.model.k
     same = np.all(_graphs(pts, k) == _graphs(moved, k), axis=(-1, -2))
     gap = _relative_gap(pts)
     m = np.asarray(mask, bool)
-    if config.model.object_pose:
-        # the object stage reads the whole assembly: the union of the posed parts (every slot real
-        # in these samples). Its PCA frame's eigenvalues are those of the final assembly, and its
-        # kNN graph is built on points that carry the first stage's differences (~1e-4, the
-        # refinement's), far above a float32 rounding: an object whose union graph changed is
-        # counted with its parts, as a part whose own graph changed is
-        assert m.all(), "the union check assumes no padded slots"
-        B, P, N = pts.shape[:3]
-        union_gap = np.array([_relative_gap(assembled[b].reshape(-1, 3)) for b in range(B)])
-        gap = np.minimum(gap, union_gap[:, None])
-        union = lambda x: _graphs(x.reshape(B, 1, P * N, 3).astype(np.float32), k)
-        same_union = np.all(union(assembled) == union(assembled_moved), axis=(-1, -2))
-        print(f"\n{name} ({what}): {int(np.sum(~same_union))} of {B} objects changed the kNN graph of their union")
-    else:
-        same_union = np.ones((len(m), 1), bool)
     assert (m & same).sum() >= 0.8 * m.sum(), f"{name}: {int((m & ~same).sum())} of {int(m.sum())} parts changed their kNN graph"
-    same = same & same_union
     _report(name, what, gap[m], rot[m], same[m])
     tol = _tolerance(gap, pts.shape[-2])
     size = np.max(np.abs(assembled[m]))
@@ -155,15 +163,20 @@ def _check(name, what, params, config, pts, mask, seed):
                                         f"at relative gap {gap.flat[worst]:.3g}")
     assert np.all(pt[ok] <= tol[ok] * size), np.max(pt[ok] / (tol[ok] * size))
     assert np.all(np.isfinite(rot[m])) and np.all(np.isfinite(pt[m]))
+    if solves:
+        _, _, a, b = _errors(params, config, pts[final], mask[final], Q[final], moved[final])
+        cd = np.asarray(geometry.chamfer_distance(a.astype(np.float32), b.astype(np.float32)))[m[final]]
+        print(f"{name} ({what}): final poses, per-part chamfer between the two assemblies: max {cd.max():.2e}")
+        assert np.all(cd < PA_THRESHOLD), f"{name} ({what}): final poses moved: chamfer {cd.max():.3g}"
     return gap[ok], rot[ok]
 
 
 def test_shipped_weights_are_equivariant_on_the_stored_samples(shipped):
     name, params, config, s = shipped
-    # mating_object's greedy assembly costs about a second per sample, run twice: one stored sample
-    # of each category (every other one) instead of both
-    pick = slice(None, None, 2) if config.model.refine_greedy else slice(None)
-    gap, rot = _check(name, "stored samples", params, config, s["points"][pick], s["mask"][pick], seed=0)
+    # mating_object's greedy assembly costs about a second per sample, run twice: its final poses
+    # on one stored sample of each category (every other one) instead of both
+    final = slice(None, None, 2) if config.model.refine_greedy else slice(None)
+    gap, rot = _check(name, "stored samples", params, config, s["points"], s["mask"], seed=0, final=final)
     assert (gap < 0.05).sum() >= 3, "the stored samples hold parts with nearly equal eigenvalues"
 
 

@@ -21,12 +21,28 @@ def test_the_two_benchmark_checkpoints_are_shipped():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_checkpoint_loads_and_matches_reference(name):
+    """The network's poses match the stored ones to float32 roundings; the final poses of a
+    model with a geometric solve (contact ICP, the search over starts, the greedy pairs) or an
+    object stage match to the part-accuracy threshold instead: those stages make discrete
+    choices (top-K contact points, the best of 48 starts) that a rounding can flip. Measured
+    on the mating_object reference: 8 inputs moved by 4 float32 roundings changed the
+    network's rotations by at most 3.9e-5 but the final ones by up to 7.7e-2, while the
+    largest per-part chamfer to the unmoved result stayed 3.0e-4 (threshold 1e-2). The check
+    fails with the solve skipped (largest per-part chamfer 2.7e-2 for mating_contact, 1.3e-2
+    for mating_object) and with the object stage skipped (1.9e-2)."""
+    from jax_assembly.metrics import PA_THRESHOLD
+    from jax_assembly.train.export import reference_outputs
     params, config = ja.load_checkpoint(name)
     ref = np.load(os.path.join(os.path.dirname(pretrained_path(name)), "reference.npz"))
     pts, mask = reference_input(config)
     np.testing.assert_array_equal(pts, ref["points"])
-    R, t = ja.assemble(params, pts, mask, config)
-    _assert_same_outputs((R, t), (ref["rot"], ref["trans"]), pts, mask)
+    out = reference_outputs(params, config, pts, mask)
+    _assert_same_outputs((out["net_rot"], out["net_trans"]), (ref["net_rot"], ref["net_trans"]), pts, mask)
+    if _solves(config):
+        cd = _part_chamfers(pts, (out["rot"], out["trans"]), (ref["rot"], ref["trans"]))
+        assert np.all(cd[mask] < PA_THRESHOLD), f"{name}: per-part chamfer to the stored assembly {cd[mask]}"
+    else:
+        _assert_same_outputs((out["rot"], out["trans"]), (ref["rot"], ref["trans"]), pts, mask)
     size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(os.path.dirname(pretrained_path(name))) for f in fs)
     assert size <= 20 * 2**20, f"{name}: {size / 2**20:.1f} MB"
 
@@ -75,6 +91,19 @@ def test_checkpoint_dirs_resolve_from_shipped_names():
     assert resolve_checkpoint_dir("mating") == os.path.abspath(pretrained_path("mating"))
     with pytest.raises(FileNotFoundError, match="shipped: "):
         resolve_checkpoint_dir("no-such-checkpoint")
+
+
+def _solves(config) -> bool:
+    """Whether ``ja.assemble`` moves the network's poses further (geometric solve, object stage)."""
+    return bool(config.model.refine_iters or config.model.object_pose)
+
+
+def _part_chamfers(pts_PxNx3, poses, other_poses):
+    """Per part: the chamfer distance (the metrics' definition) between its points posed by
+    ``poses`` and by ``other_poses``, each ``(R [P, 3, 3], t [P, 3])``."""
+    from jax_assembly import geometry
+    posed = [np.einsum("pij,pnj->pni", R, pts_PxNx3) + t[:, None] for R, t in (poses, other_poses)]
+    return np.asarray(geometry.chamfer_distance(*map(np.float32, posed)))
 
 
 def _assert_same_outputs(got, want, pts, mask):

@@ -51,25 +51,23 @@ def _probe(tmp_path, **model):
     return after, before, _centre_rmse_t(fresh)
 
 
-def _probe_gd(tmp_path, **model):
-    return _probe(tmp_path, **model)[0]["gd"]
-
-
 def test_probe_learns_rotations_under_resampling(tmp_path):
     """4 parts (2 cuts of one Bracket), 128 fresh points each per step, 500 steps, scored on
-    fresh samples and rotations: the mean geodesic error falls below half of the untrained
-    model's on the same samples (and below half of chance), the translations beat the centre
-    predictor, and some parts are placed (PA > 0).
+    fresh samples and rotations: the mean geodesic error falls below 0.65 of the untrained
+    model's on the same samples and below 0.6 of chance, and the translations beat the centre
+    predictor by 10 %.
 
-    Measured on a 2-core machine: this recipe ends at 0.84 rad against 1.93 for its initial
-    parameters, RMSE(T) 8.5e-2 against the centre predictor's 12.1e-2, PA 6.3 % (earlier:
-    0.94 rad, and 0.85 with the part correlation on and the squared translation loss only). The model this project had before
-    (``_probe_gd(tmp_path, encoder="vn", rot_head="vn", head_trans="invariant", corr=True)``,
-    the VN-DGCNN encoder with the VN head, the same budget and widths) ends at 1.93 rad, so
-    the test fails on it; at 250 steps and 96 points the recipe itself only reached 1.23.
+    The bounds sit outside the spread of the recipe over seeds and float roundings, measured on
+    2-core machines (8 runs: train seeds 0-3; seed 0 with ``XLA_FLAGS`` set to
+    ``--xla_cpu_multi_thread_eigen=false``, ``--xla_force_host_platform_device_count=2`` and
+    both; another host): GD 0.79-0.99 rad (at most 0.51 of the untrained model's), RMSE(T)
+    at most 0.82 of the centre predictor's (12.1e-2). The model this project had before
+    (``_probe(tmp_path, encoder="vn", rot_head="vn", head_trans="invariant", corr=True)``, the
+    VN-DGCNN encoder with the VN head, the same budget and widths) ends at GD 2.15 rad (0.87 of
+    its untrained 2.47) and RMSE(T) 1.01 of the centre predictor's, so the test fails on it. PA
+    is not asserted: it was 0 in 2 of the 8 runs of the recipe (16 scored parts).
     """
     after, before, centre = _probe(tmp_path)
-    assert after["gd"] < 0.5 * before["gd"], (after, before)
-    assert after["gd"] < 0.5 * CHANCE_GD, after
-    assert after["rmse_t"] < 0.8 * centre, (after, centre)
-    assert after["pa"] > 0, after
+    assert after["gd"] < 0.65 * before["gd"], (after, before)
+    assert after["gd"] < 0.6 * CHANCE_GD, after
+    assert after["rmse_t"] < 0.9 * centre, (after, centre)

@@ -5,12 +5,14 @@ import json
 import os
 import shutil
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .. import pretrained
 from ..config import override
 from ..batch import BATCH_KEYS
-from ..model import assemble
+from ..model import assemble, forward
 from .checkpoint import load_checkpoint, resolve_checkpoint_dir, save_params
 from .evaluate import TABLE_COLUMNS
 
@@ -121,12 +123,25 @@ def _part_count(dcfg) -> str:
     return f"{lo} parts" if lo == hi else f"{lo}..{hi} parts"
 
 
+def reference_outputs(params, config, pts_PxNx3, mask_P) -> dict:
+    """What ``reference.npz`` stores for a checkpoint on the fixed input: the poses of
+    :func:`jax_assembly.assemble` (``rot``, ``trans``) and the network's own poses before any
+    geometric solve or object stage (``net_rot``, ``net_trans``; the same poses for a model
+    without those stages). The tests hold the network's poses to float32 roundings and the
+    solved ones to the metric's threshold, since the solve's discrete choices (top-K contact
+    points, the best of many starts) may flip under a rounding."""
+    R, t = assemble(params, pts_PxNx3, mask_P, config)
+    net = jax.jit(lambda p, x, m: forward(p, x, m, config, refine=False))(
+        params, jnp.asarray(pts_PxNx3, jnp.float32)[None], jnp.asarray(mask_P, bool)[None])
+    return {"rot": np.asarray(R), "trans": np.asarray(t),
+            "net_rot": np.asarray(net["rot"][0]), "net_trans": np.asarray(net["trans"][0])}
+
+
 def _write_reference(dest: str) -> None:
     """``reference.npz``: the fixed input and the outputs of the checkpoint read back from ``dest``."""
     params, config = load_checkpoint(os.path.join(dest, "checkpoint"))
     pts, mask = pretrained.reference_input(config)
-    R, t = assemble(params, pts, mask, config)
-    np.savez(os.path.join(dest, "reference.npz"), points=pts, mask=mask, rot=np.asarray(R), trans=np.asarray(t))
+    np.savez(os.path.join(dest, "reference.npz"), points=pts, mask=mask, **reference_outputs(params, config, pts, mask))
 
 
 def _write_samples(dest: str, samples: dict) -> None:
