@@ -35,6 +35,11 @@ from .meshutil import components, from_arrays, to_arrays, written_mesh_problem
 __all__ = ["CRUMB_FRACTION", "FractureError", "interior_points", "noisy_halfspace", "voronoi_pieces", "next_merge", "fracture"]
 
 _NOISE_GRID_MAX = 64
+_ROUGH_GRID_MAX = 96
+ROUGH_WAVES = 6
+"""Waves of the fine octave of a rough wall (``roughness > 0``)."""
+ROUGH_RATIO = 4.0
+"""A rough wall's fine octave has about ``wavelength / ROUGH_RATIO``."""
 CRUMB_FRACTION = 1e-6
 """Fragments below this volume fraction (boolean debris on seams) are dropped."""
 
@@ -70,20 +75,26 @@ def _frame(normal_3):
 
 
 def noisy_halfspace(point_3, normal_3, cover_Mx3, amplitude: float, wavelength: float,
-                    rng: np.random.Generator) -> mf.Manifold:
-    """Solid ``{x : (x - p).n >= -h(u, v)}`` for a smooth random ``h`` with ``|h| <= amplitude``.
+                    rng: np.random.Generator, roughness: float = 0.0) -> mf.Manifold:
+    """Solid ``{x : (x - p).n >= -h(u, v)}`` for a smooth random ``h`` with
+    ``|h| <= amplitude + roughness``.
 
     ``h`` is a sum of a few random plane waves of about ``wavelength``; ``(u, v)`` are
-    coordinates in the plane through ``point`` with normal ``normal``. The solid is bounded:
-    a heightfield prism over a square window that covers the points ``cover`` (projected onto
-    the plane, plus a margin) and reaches deeper than all of them.
+    coordinates in the plane through ``point`` with normal ``normal``. With ``roughness > 0``
+    a second octave of :data:`ROUGH_WAVES` waves of about ``wavelength / ROUGH_RATIO`` and
+    amplitude ``roughness`` is added (drawn after the first, on a finer grid): a rough wall.
+    The solid is bounded: a heightfield prism over a square window that covers the points
+    ``cover`` (projected onto the plane, plus a margin) and reaches deeper than all of them.
     """
     frame = _frame(-np.asarray(normal_3, np.float64))  # local z' along -normal
     local = (np.asarray(cover_Mx3, np.float64) - point_3) @ frame.T
-    margin = 2.0 * amplitude + 0.05
+    margin = 2.0 * (amplitude + roughness) + 0.05
     centre = 0.5 * (local[:, :2].min(0) + local[:, :2].max(0))
     half = 0.5 * float((local[:, :2].max(0) - local[:, :2].min(0)).max()) + margin
-    n_grid = int(np.clip(np.ceil(2 * half / (wavelength / 8)), 8, _NOISE_GRID_MAX))
+    if roughness > 0:
+        n_grid = int(np.clip(np.ceil(2 * half / (wavelength / ROUGH_RATIO / 6)), 8, _ROUGH_GRID_MAX))
+    else:
+        n_grid = int(np.clip(np.ceil(2 * half / (wavelength / 8)), 8, _NOISE_GRID_MAX))
     lin = np.linspace(-half, half, n_grid)
     uu, vv = np.meshgrid(lin + centre[0], lin + centre[1], indexing="ij")
     h = np.zeros_like(uu)
@@ -92,6 +103,13 @@ def noisy_halfspace(point_3, normal_3, cover_Mx3, amplitude: float, wavelength: 
         k = 2 * np.pi / (wavelength * rng.uniform(0.7, 1.4))
         h += np.sin(k * (np.cos(ang) * uu + np.sin(ang) * vv) + rng.uniform(0, 2 * np.pi))
     h *= amplitude / _NOISE_WAVES
+    if roughness > 0:
+        fine = np.zeros_like(uu)
+        for _ in range(ROUGH_WAVES):
+            ang = rng.uniform(0, 2 * np.pi)
+            k = 2 * np.pi * ROUGH_RATIO / (wavelength * rng.uniform(0.7, 1.4))
+            fine += np.sin(k * (np.cos(ang) * uu + np.sin(ang) * vv) + rng.uniform(0, 2 * np.pi))
+        h += fine * (roughness / ROUGH_WAVES)
     depth = float(max(0.0, -local[:, 2].min())) + margin
     verts, faces = slab_arrays(h, lin, depth)
     verts[:, :2] += centre
@@ -99,7 +117,7 @@ def noisy_halfspace(point_3, normal_3, cover_Mx3, amplitude: float, wavelength: 
 
 
 def _cell(seeds_Kx3, k: int, others, box: mf.Manifold, wall_noise: float, wavelength: float,
-          wall_entropy: int, walls_cache: dict) -> mf.Manifold:
+          wall_entropy: int, walls_cache: dict, roughness: float = 0.0) -> mf.Manifold:
     """Points of ``box`` closer to seed ``k`` than to every seed in ``others`` (noisy walls
     where ``wall_noise > 0``; the wall on ``k``'s side of ``(k, j)`` is drawn from its own
     stream over the whole box and kept in ``walls_cache``, so a re-partition with other
@@ -112,7 +130,7 @@ def _cell(seeds_Kx3, k: int, others, box: mf.Manifold, wall_noise: float, wavele
     region = box
     for n, mid in zip(normals, mids):
         region = region.trim_by_plane(tuple(n), float(mid @ n))
-    if wall_noise > 0 and not region.is_empty():
+    if wall_noise + roughness > 0 and not region.is_empty():
         # replace each wall the planar cell actually touches by a noisy one; walls
         # farther than twice the amplitude from the cell cannot reach it
         corners = to_arrays(region)[0]
@@ -120,11 +138,11 @@ def _cell(seeds_Kx3, k: int, others, box: mf.Manifold, wall_noise: float, wavele
         box_corners = to_arrays(box)[0]
         walls = []
         for j, n, mid, gap in zip(others, normals, mids, gaps.min(0)):
-            if gap > 2.0 * wall_noise:
+            if gap > 2.0 * (wall_noise + roughness):
                 continue
             if (k, j) not in walls_cache:
                 walls_cache[(k, j)] = noisy_halfspace(mid, n, box_corners, wall_noise, wavelength,
-                                                      np.random.default_rng([wall_entropy, k, j]))
+                                                      np.random.default_rng([wall_entropy, k, j]), roughness)
             walls.append(walls_cache[(k, j)])
         region = mf.Manifold.batch_boolean([box] + walls, mf.OpType.Intersect)
     return region
@@ -132,7 +150,7 @@ def _cell(seeds_Kx3, k: int, others, box: mf.Manifold, wall_noise: float, wavele
 
 def voronoi_pieces(solid: mf.Manifold, seeds_Kx3, rng: np.random.Generator,
                    wall_noise: float = 0.0, wavelength: float = 0.35, groups=None,
-                   walls_cache: dict | None = None) -> list[mf.Manifold]:
+                   walls_cache: dict | None = None, roughness: float = 0.0) -> list[mf.Manifold]:
     """Sequential (noisy) Voronoi partition of ``solid`` by ``seeds``; see the module doc.
 
     ``groups`` (default: one group per seed) lists seed indices whose cells form one piece;
@@ -151,7 +169,8 @@ def voronoi_pieces(solid: mf.Manifold, seeds_Kx3, rng: np.random.Generator,
     remaining, pieces = solid, []
     for g, group in enumerate(groups[:-1]):
         later = [j for other in groups[g + 1:] for j in other]
-        cells = [_cell(seeds, k, later, box, wall_noise, wavelength, wall_entropy, walls_cache) for k in group]
+        cells = [_cell(seeds, k, later, box, wall_noise, wavelength, wall_entropy, walls_cache, roughness)
+                 for k in group]
         region = cells[0] if len(cells) == 1 else mf.Manifold.batch_boolean(cells, mf.OpType.Add)
         # one split against the region gives both the piece and the rest, so the two share
         # the region's walls exactly and no face of the object is ever subtracted from itself
@@ -197,8 +216,11 @@ def next_merge(fragments: list[mf.Manifold], total_volume: float, min_volume_fra
 
 def fracture(solid: mf.Manifold, num_pieces: int, rng: np.random.Generator, *, min_parts: int = 2,
              max_parts: int = 20, min_volume_fraction: float = 0.02, wall_noise: float = 0.0,
-             wavelength: float = 0.35):
+             wavelength: float = 0.35, roughness: float = 0.0):
     """Break ``solid`` into about ``num_pieces`` watertight, connected pieces.
+
+    ``wall_noise`` curves the walls (0: planar Voronoi walls); ``roughness`` adds a fine octave
+    to them (rough walls, :func:`noisy_halfspace`).
 
     Returns ``(pieces, seeds_Kx3)`` with ``pieces`` a list of ``(verts_Vx3, faces_Fx3)`` in
     the solid's frame, or ``None`` if fewer than ``min_parts`` pieces survive merging.
@@ -215,7 +237,7 @@ def fracture(solid: mf.Manifold, num_pieces: int, rng: np.random.Generator, *, m
     groups, walls = [[k] for k in range(len(seeds))], {}
     while True:
         pieces = voronoi_pieces(solid, seeds, np.random.default_rng(wall_seed), wall_noise=wall_noise,
-                                wavelength=wavelength, groups=groups, walls_cache=walls)
+                                wavelength=wavelength, groups=groups, walls_cache=walls, roughness=roughness)
         fragments, owner = [], []
         for g, piece in enumerate(pieces):
             for c in components(piece, CRUMB_FRACTION * total):  # boolean crumbs are dropped

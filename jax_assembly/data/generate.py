@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from . import cuts, fracture, shapes
+from . import families as famlib
 from .meshutil import atomic_write_text, format_obj, mesh_volume, to_arrays
 
 __all__ = [
@@ -49,17 +50,27 @@ __all__ = [
     "GenerationReport",
     "plan_shapes",
     "split_shapes",
+    "split_benchmark",
+    "FAMILY_VERSION",
+    "FAMILY_WALLS",
     "generate_benchmark",
 ]
 
-GENERATOR_VERSION = "1.3"
+GENERATOR_VERSION = "1.4"
 """1.1: pieces are judged as written to OBJ and read back (a retry replaces bad ones);
 1.2: fracture merging re-partitions by seed groups instead of uniting meshes;
 1.3: manifold3d 4 (its meshes differ from 3.x's in vertex order and count), and the canonical
 pose is a function of the shape (boxes' sides sorted, brackets upright with an L's longer arm
-along x, a stool's first leg on +x: ``shapes.CANONICAL_POSE_RULES``)."""
+along x, a stool's first leg on +x: ``shapes.CANONICAL_POSE_RULES``);
+1.4: shape families with no category (``families``), their varied cuts and fracture walls, and
+held-out families; the categories' samples and splits are those of 1.3, byte for byte."""
 TASK_VERSIONS = {"mating": "1.3", "fracture": "1.3"}
-"""The generator version each task's samples were last changed in (recorded in manifests)."""
+"""The generator version each task's category samples were last changed in (recorded in manifests)."""
+FAMILY_VERSION = "1.4"
+"""The generator version of the family samples (recorded in a manifest that has families)."""
+FAMILY_WALLS = {"planar": (0.0, 0.0), "curved": (None, 0.0), "rough": (None, 0.01)}
+"""Fracture wall styles of family samples: ``(wall_noise, roughness)``; ``None`` takes the
+benchmark's ``wall_noise``. Used round-robin over a shape's samples."""
 TASKS = ("mating", "fracture")
 DEFAULTS = {
     "mating": {"num_shapes": 280, "cuts_per_shape": 8},
@@ -86,30 +97,38 @@ def _shape_id(category: str, index: int) -> str:
     return f"{snake}_{index:04d}"
 
 
-def plan_shapes(num_shapes: int, categories=None) -> list[tuple[str, int, str]]:
+def plan_shapes(num_shapes: int, categories=None, families=(), family_shapes: int = 0
+                ) -> list[tuple[str, int, str]]:
     """Shapes of a benchmark: ``[(category, index_within_category, shape_id)]``.
 
-    Shape ``i`` belongs to ``categories[i % C]``, so categories are balanced.
+    Shape ``i < num_shapes`` belongs to ``categories[i % C]``, so categories are balanced;
+    then ``family_shapes`` shapes of each family in ``families`` follow (the "category" of a
+    family shape is its family's name). The categories' shapes do not depend on the families.
     """
     cats = tuple(categories) if categories else shapes.CATEGORIES
     for c in cats:
         shapes.category_builder(c)  # validates the name
-    return [(cats[i % len(cats)], i // len(cats), _shape_id(cats[i % len(cats)], i // len(cats)))
-            for i in range(num_shapes)]
+    for f in families:
+        famlib.resolve_params(f)  # validates the name
+    planned = [(cats[i % len(cats)], i // len(cats), _shape_id(cats[i % len(cats)], i // len(cats)))
+               for i in range(num_shapes)]
+    return planned + [(f, i, _shape_id(f, i)) for f in families for i in range(family_shapes)]
 
 
-def split_shapes(planned, val_fraction: float, seed: int, test_fraction: float = 0.0) -> tuple[list, list, list]:
+def split_shapes(planned, val_fraction: float, seed: int, test_fraction: float = 0.0, *,
+                 stream: str = "split") -> tuple[list, list, list]:
     """Split shapes (not cuts) into ``(train, val, test)``, stratified by category.
 
     Per category of ``n`` shapes, a seeded permutation gives ``round(val_fraction * n)`` shapes
     to val and the next ``round(test_fraction * n)`` to test; a positive fraction gets at least
     one shape as long as one shape is left for training. The val choice does not depend on
-    ``test_fraction``.
+    ``test_fraction``. ``stream`` names the random stream (the families' shapes are split on
+    their own, so that adding families leaves the categories' splits as they were).
     """
     if val_fraction < 0 or test_fraction < 0 or val_fraction + test_fraction >= 1:
         raise ValueError(f"need val_fraction, test_fraction >= 0 with a sum below 1, "
                          f"got {val_fraction}, {test_fraction}")
-    rng = np.random.default_rng([seed, _tag("split")])
+    rng = np.random.default_rng([seed, _tag(stream)])
     train, val, test = [], [], []
     by_cat: dict[str, list] = {}
     for item in planned:
@@ -131,6 +150,34 @@ def split_shapes(planned, val_fraction: float, seed: int, test_fraction: float =
         for i, item in enumerate(items):
             {"val": val, "test": test}.get(role.get(i), train).append(item)
     return train, val, test
+
+
+def split_benchmark(planned, val_fraction: float, seed: int, test_fraction: float = 0.0,
+                    heldout=()) -> dict[str, list]:
+    """The split files of a benchmark: ``{"train", "val", "test", "heldout"}`` -> shapes.
+
+    The categories' shapes are split by :func:`split_shapes` exactly as in a benchmark without
+    families; the families' shapes are split the same way on a stream of their own. Every
+    shape of a name in ``heldout`` (a family or a category of the benchmark) then leaves
+    train / val / test for the ``heldout`` split: a whole generator never seen in training.
+    The other names' splits do not depend on which are held out.
+    """
+    names = {c for c, _, _ in planned}
+    missing = sorted(set(heldout) - names)
+    if missing:
+        raise ValueError(f"held-out {missing[0]!r} is not a family or category of this benchmark; "
+                         f"choose from {', '.join(sorted(names))}")
+    cats = [item for item in planned if not famlib.is_family(item[0])]
+    fams = [item for item in planned if famlib.is_family(item[0])]
+    parts = [split_shapes(cats, val_fraction, seed, test_fraction)]
+    if fams:
+        parts.append(split_shapes(fams, val_fraction, seed, test_fraction, stream="split-families"))
+    out = {"train": [], "val": [], "test": [], "heldout": []}
+    for part in parts:
+        for name, items in zip(("train", "val", "test"), part):
+            for item in items:
+                out["heldout" if item[0] in heldout else name].append(item)
+    return out
 
 
 @dataclass(frozen=True)
@@ -160,6 +207,7 @@ class GenerationReport:
     train_shapes: int = 0
     val_shapes: int = 0
     test_shapes: int = 0
+    heldout_shapes: int = 0
 
     @property
     def samples_per_second(self) -> float:
@@ -169,23 +217,30 @@ class GenerationReport:
         return (
             f"{self.task}: {self.written} samples written, {self.existing} already present, "
             f"{len(self.failed)} failed, {self.seconds:.1f} s ({self.samples_per_second:.2f} samples/s); "
-            f"{self.train_shapes} train / {self.val_shapes} val / {self.test_shapes} test shapes "
-            f"under {self.root}/{self.subset}"
+            f"{self.train_shapes} train / {self.val_shapes} val / {self.test_shapes} test shapes"
+            + (f" / {self.heldout_shapes} held-out" if self.heldout_shapes else "")
+            + f" under {self.root}/{self.subset}"
         )
 
 
 _SHAPE_CACHE: dict = {}
-_RECORDED_ONLY = ("num_shapes", "val_fraction", "test_fraction", "manifold3d")
-"""Manifest entries that change no sample file (a rerun with other values only re-splits), or
-that are recorded for the reader (the manifold3d version the meshes were made with)."""
+_RECORDED_ONLY = ("num_shapes", "val_fraction", "test_fraction", "manifold3d", "heldout", "shape_family",
+                  "family_shapes")
+"""Manifest entries that change no sample file (a rerun with other values only re-splits or
+adds shapes), or that are recorded for the reader (the manifold3d version the meshes were
+made with, the family of every shape)."""
 
 
-def _shape(category: str, index: int, seed: int):
-    key = (category, index, seed)
+def _shape(category: str, index: int, seed: int, family_params=None):
+    key = (category, index, seed, family_params)
     if key not in _SHAPE_CACHE:
         _SHAPE_CACHE.clear()
         rng = np.random.default_rng([seed, _tag(category), index])
-        _SHAPE_CACHE[key] = shapes.make_shape(category, rng)
+        if famlib.is_family(category):
+            params = dict(dict(family_params or ()).get(category, ()))
+            _SHAPE_CACHE[key] = famlib.make_family_shape(category, rng, params)
+        else:
+            _SHAPE_CACHE[key] = shapes.make_shape(category, rng)
     return _SHAPE_CACHE[key]
 
 
@@ -195,19 +250,27 @@ def _make_sample(job: _Job, solid):
     entropy = [job.seed, _tag(job.task), _tag(job.category), job.index, job.k]
     rng = np.random.default_rng(entropy)
     meta = {"sample_seed_entropy": entropy}
+    family = famlib.is_family(job.category)
     if job.task == "mating":
-        cut_type = opts["cut_types"][job.k % len(opts["cut_types"])]
+        types = opts["family_cut_types"] if family else opts["cut_types"]
+        cut_type = types[job.k % len(types)]
         result = cuts.mating_cut(solid, cut_type, rng, max_tries=opts["max_tries"])
         if result is None:
             return None, f"no acceptable {cut_type} cut in {opts['max_tries']} tries"
         meta["cut"] = result.meta
         return result.parts, meta
+    wall_noise, roughness, walls = opts["wall_noise"], 0.0, None
+    if family:
+        walls = opts["family_walls"][job.k % len(opts["family_walls"])]
+        noise, roughness = FAMILY_WALLS[walls]
+        wall_noise = opts["wall_noise"] if noise is None else noise
     for attempt in range(1, opts["max_tries"] + 1):
         target = int(rng.integers(opts["min_parts"], opts["max_parts"] + 1))
         try:
             result = fracture.fracture(
                 solid, target, rng, min_parts=opts["min_parts"], max_parts=opts["max_parts"],
-                min_volume_fraction=opts["min_volume_fraction"], wall_noise=opts["wall_noise"],
+                min_volume_fraction=opts["min_volume_fraction"], wall_noise=wall_noise,
+                roughness=roughness,
             )
         except fracture.FractureError:
             continue
@@ -217,12 +280,23 @@ def _make_sample(job: _Job, solid):
                 "method": "sequential-voronoi",
                 "target_pieces": target,
                 "seeds": seeds.tolist(),
-                "wall_noise": opts["wall_noise"],
+                "wall_noise": wall_noise,
                 "min_volume_fraction": opts["min_volume_fraction"],
                 "tries": attempt,
             }
+            if family:
+                meta["fracture"].update({"walls": walls, "roughness": roughness})
             return pieces, meta
     return None, f"no valid fracture in {opts['max_tries']} tries"
+
+
+def _jsonable(value):
+    """Tuples as lists, recursively (family parameters as the manifest and meta.json write them)."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return [_jsonable(v) for v in value]
+    return value
 
 
 def _run_job(args) -> tuple[str, str, str]:
@@ -233,7 +307,8 @@ def _run_job(args) -> tuple[str, str, str]:
     sample_id = f"{job.subset}/{job.category}/{job.shape_id}/fractured_{job.k}"
     if final.is_dir():
         return sample_id, "existing", ""
-    solid = _shape(job.category, job.index, job.seed)
+    family = famlib.is_family(job.category)
+    solid = _shape(job.category, job.index, job.seed, dict(job.options).get("family_params"))
     shape_dir.mkdir(parents=True, exist_ok=True)
     obj_path = shape_dir / "object.obj"
     if not obj_path.exists():
@@ -254,9 +329,13 @@ def _run_job(args) -> tuple[str, str, str]:
         area = float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
         records.append({"file": name, "volume": mesh_volume(verts, faces), "area": area,
                         "num_faces": int(len(faces))})
+    if family:
+        meta = {"family": job.category, "canonical_pose": famlib.FAMILY_POSE_RULES[job.category],
+                "family_params": _jsonable(dict(dict(dict(job.options)["family_params"])[job.category])),
+                **meta}
     meta = {
         "generator": "jax_assembly.data",
-        "generator_version": TASK_VERSIONS[job.task],
+        "generator_version": FAMILY_VERSION if family else TASK_VERSIONS[job.task],
         "task": job.task,
         "sample_id": sample_id,
         "category": job.category,
@@ -297,7 +376,9 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
                        workers: int | None = None,
                        cut_types=cuts.PAPER_CUT_TYPES, wall_noise: float = 0.02,
                        min_volume_fraction: float = 0.02, max_tries: int | None = None,
-                       subset: str | None = None, progress: bool = True) -> GenerationReport:
+                       subset: str | None = None, progress: bool = True,
+                       families=(), family_shapes: int = 20, family_params=None, heldout=(),
+                       family_cut_types=cuts.CUT_TYPES, family_walls=tuple(FAMILY_WALLS)) -> GenerationReport:
     """Generate (or complete) a benchmark under ``out``; see the module doc for the layout.
 
     Args:
@@ -319,6 +400,17 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
       max_tries: attempts per sample before it is recorded as failed (default 50 / 10).
       subset: folder name (default: the task name).
       progress: show a tqdm bar.
+      families: shape families with no category (:data:`~.families.FAMILIES`) generated beside
+        the ``num_shapes`` category shapes (``num_shapes=0``: families only).
+      family_shapes: shapes per family.
+      family_params: ``{family: {parameter: value}}`` over the defaults of
+        :data:`~.families.FAMILY_PARAMS` (validated: ``ValueError`` naming the parameter).
+      heldout: families (or categories) whose every shape goes to the ``heldout`` split
+        (``<subset>.heldout.txt``) instead of train / val / test.
+      family_cut_types: ``mating`` cut types of the family shapes, round-robin over ``k``
+        (default: all of :data:`~.cuts.CUT_TYPES`).
+      family_walls: ``fracture`` wall styles of the family shapes, round-robin over ``k``
+        (:data:`FAMILY_WALLS`: planar, curved, rough).
     Returns a :class:`GenerationReport`; samples that already exist (or are known to fail)
     are skipped, so calling this on a complete benchmark takes about a second and only
     rewrites the split files.
@@ -335,7 +427,26 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
     cuts_per_shape = DEFAULTS[task]["cuts_per_shape"] if cuts_per_shape is None else int(cuts_per_shape)
     subset = subset or task
     root = Path(out).resolve()
-    planned = plan_shapes(num_shapes, categories)
+    families = tuple(dict.fromkeys(families or ()))
+    family_params = dict(family_params or {})
+    for f in family_params:
+        if f not in families:
+            raise ValueError(f"family_params names {f!r}, which is not among the benchmark's families "
+                             f"({', '.join(families) or 'none'})")
+    resolved = {f: famlib.resolve_params(f, family_params.get(f)) for f in families}  # validates them
+    if families and not 1 <= int(family_shapes) <= 10000:
+        raise ValueError(f"family_shapes={family_shapes} is not allowed; expected an integer in [1, 10000]")
+    if families:
+        if task == "mating":
+            if not family_cut_types:
+                raise ValueError("family_cut_types is empty; choose from " + ", ".join(cuts.CUT_TYPES))
+            for ct in family_cut_types:
+                if ct not in cuts.CUT_TYPES:
+                    raise ValueError(f"unknown family cut type {ct!r}; choose from {', '.join(cuts.CUT_TYPES)}")
+        elif not family_walls or any(w not in FAMILY_WALLS for w in family_walls):
+            raise ValueError(f"family_walls={list(family_walls)} is not allowed; expected a non-empty subset of "
+                             f"{', '.join(FAMILY_WALLS)}")
+    planned = plan_shapes(num_shapes, categories, families, int(family_shapes))
     if task == "mating":
         options = {"cut_types": tuple(cut_types), "max_tries": max_tries or 50}
     else:
@@ -343,10 +454,23 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
                    "min_volume_fraction": float(min_volume_fraction), "max_tries": max_tries or 10}
     params = {
         "generator_version": TASK_VERSIONS[task], "task": task, "seed": seed,
-        "categories": sorted({c for c, _, _ in planned}), "cuts_per_shape": cuts_per_shape,
+        "categories": sorted({c for c, _, _ in planned if not famlib.is_family(c)}),
+        "cuts_per_shape": cuts_per_shape,
         **{k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
     }
-    splits = split_shapes(planned, val_fraction, seed, test_fraction)  # validates the fractions early
+    if families:  # recorded only when there are families: a category benchmark's manifest is as it was
+        fam_key = "family_cut_types" if task == "mating" else "family_walls"
+        fam_values = tuple(family_cut_types if task == "mating" else family_walls)
+        options.update({fam_key: fam_values, "family_params": tuple(
+            (f, tuple(sorted(resolved[f].items()))) for f in sorted(families))})
+        params.update({
+            "family_generator_version": FAMILY_VERSION, "families": sorted(families),
+            "family_params": _jsonable(resolved), fam_key: list(fam_values),
+            "canonical_pose": {f: famlib.FAMILY_POSE_RULES[f] for f in sorted(families)},
+        })
+    params = json.loads(json.dumps(params))
+    heldout = tuple(dict.fromkeys(heldout or ()))
+    splits = split_benchmark(planned, val_fraction, seed, test_fraction, heldout)  # validates them early
     root.mkdir(parents=True, exist_ok=True)
     manifest = root / f"{subset}.generator.json"
     if manifest.exists():
@@ -358,9 +482,14 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
                 f"{root} already holds a '{subset}' benchmark generated with different parameters "
                 f"({', '.join(diff)}); use another --out folder or delete {manifest}"
             )
-    atomic_write_text(manifest, json.dumps({**params, "num_shapes": num_shapes, "val_fraction": val_fraction,
-                                            "test_fraction": test_fraction, "manifold3d": _manifold3d_version()},
-                                           indent=1, sort_keys=True) + "\n")
+    recorded = {"num_shapes": num_shapes, "val_fraction": val_fraction, "test_fraction": test_fraction,
+                "manifold3d": _manifold3d_version()}
+    if families:
+        recorded["family_shapes"] = int(family_shapes)
+        recorded["shape_family"] = {f"{subset}/{c}/{sid}": c for c, _, sid in planned if famlib.is_family(c)}
+    if heldout:
+        recorded["heldout"] = list(heldout)
+    atomic_write_text(manifest, json.dumps({**params, **recorded}, indent=1, sort_keys=True) + "\n")
     _clean_stale(root / subset)
 
     opt_items = tuple(sorted(options.items()))
@@ -414,11 +543,12 @@ def generate_benchmark(task: str, out, num_shapes: int | None = None, seed: int 
         if pool is not None:
             pool.terminate()
     report.seconds = time.perf_counter() - start
-    stale = root / f"{subset}.test.txt"
-    if not test_fraction and stale.exists():
-        stale.unlink()
-    for name, items in zip(("train", "val", "test"), splits):
-        if name == "test" and not test_fraction:
+    for name, unused in (("test", not test_fraction), ("heldout", not heldout)):
+        stale = root / f"{subset}.{name}.txt"
+        if unused and stale.exists():
+            stale.unlink()
+    for name, items in splits.items():
+        if (name == "test" and not test_fraction) or (name == "heldout" and not heldout):
             continue
         lines = sorted(f"{subset}/{c}/{sid}" for c, _, sid in items if f"{subset}/{c}/{sid}" in done_shapes)
         atomic_write_text(root / f"{subset}.{name}.txt", "".join(line + "\n" for line in lines))
