@@ -268,7 +268,22 @@ _MAKE_DATA_DOC = """Generate a procedural shape-assembly benchmark in the Breaki
 Examples:
   bin/make-data --task mating --out data/synthetic --num-shapes 280 --seed 0
   bin/make-data --task fracture --out data/synthetic --min-parts 2 --max-parts 8
+  bin/make-data --task mating --out data/families --families Primitives Revolved Extruded Blob Shell Joined \\
+      --heldout Shell Joined        # the 14 categories plus six families; two families held out
 """
+
+
+def _families_epilog() -> str:
+    from jax_assembly.data.families import FAMILIES, FAMILY_DOCS, FAMILY_PARAMS, FAMILY_POSE_RULES
+
+    lines = ["shape families (--families; no category, canonical pose rule in brackets; "
+             "--family-param Family.name=value):"]
+    for name in FAMILIES:
+        params = ", ".join(f"{k}={','.join(v.default)} (of {','.join(v.choices)})" if v.choices
+                           else f"{k}={v.default} ({v.lo:g}..{v.hi:g})" for k, v in FAMILY_PARAMS[name].items())
+        lines.append(f"  {name:<11} {FAMILY_DOCS[name]} [pose: {FAMILY_POSE_RULES[name]}]")
+        lines.append(f"  {'':<11}   {params}")
+    return "\n".join(lines)
 
 
 def make_data_main(argv=None):
@@ -277,13 +292,15 @@ def make_data_main(argv=None):
     from jax_assembly.data.cuts import CUT_TYPES, PAPER_CUT_TYPES
     from jax_assembly.data.shapes import CATEGORIES
 
-    p = argparse.ArgumentParser(prog="bin/make-data", description=_MAKE_DATA_DOC,
+    from jax_assembly.data.families import FAMILIES, parse_family_params
+
+    p = argparse.ArgumentParser(prog="bin/make-data", description=_MAKE_DATA_DOC, epilog=_families_epilog(),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", choices=gen.TASKS, required=True,
                    help="mating: two-part NSM cuts; fracture: multi-part pieces")
     p.add_argument("--out", required=True, help="dataset root folder (created if missing)")
     p.add_argument("--num-shapes", type=int, default=None,
-                   help="objects, balanced over categories (default: mating %d, fracture %d)"
+                   help="category objects, balanced over categories (default: mating %d, fracture %d)"
                    % (gen.DEFAULTS["mating"]["num_shapes"], gen.DEFAULTS["fracture"]["num_shapes"]))
     p.add_argument("--seed", type=int, default=0, help="master seed (same seed, same files)")
     p.add_argument("--min-parts", type=int, default=2, help="fracture: fewest pieces (default 2)")
@@ -305,16 +322,31 @@ def make_data_main(argv=None):
                    help="fracture: amplitude of curved fracture walls, 0 for planar (default 0.02)")
     p.add_argument("--min-volume-fraction", type=float, default=0.02,
                    help="fracture: smallest piece as a fraction of the object volume (default 0.02)")
+    p.add_argument("--families", nargs="+", default=[], choices=FAMILIES, metavar="FAMILY",
+                   help="shape families with no category generated beside the categories' shapes "
+                   "(--num-shapes 0: families only): " + " ".join(FAMILIES))
+    p.add_argument("--family-shapes", type=int, default=20, help="shapes per family (default 20)")
+    p.add_argument("--family-param", action="append", default=[], metavar="FAMILY.NAME=VALUE",
+                   help="a family parameter, e.g. Blob.amplitude=0.4 or Primitives.kinds=box,sphere (repeatable)")
+    p.add_argument("--heldout", nargs="+", default=[], metavar="NAME",
+                   help="families (or categories) whose every shape goes to <subset>.heldout.txt, none to "
+                   "train/val/test: a generator never seen in training")
+    p.add_argument("--family-cut-types", nargs="+", default=list(CUT_TYPES), choices=CUT_TYPES,
+                   help="mating cut types of the family shapes, round-robin (default: all five)")
+    p.add_argument("--family-walls", nargs="+", default=list(gen.FAMILY_WALLS), choices=tuple(gen.FAMILY_WALLS),
+                   help="fracture walls of the family shapes, round-robin (default: planar curved rough)")
     p.add_argument("--subset", default=None, help="subset folder name (default: the task name)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     try:
+        family = dict(families=a.families, family_shapes=a.family_shapes, family_params=parse_family_params(
+            a.family_param), heldout=a.heldout, family_cut_types=a.family_cut_types, family_walls=a.family_walls)
         report = gen.generate_benchmark(
             a.task, a.out, a.num_shapes, a.seed, categories=a.categories, cuts_per_shape=a.cuts_per_shape,
             min_parts=a.min_parts, max_parts=a.max_parts, val_fraction=a.val_fraction,
             test_fraction=a.test_fraction, workers=a.workers,
             cut_types=a.cut_types, wall_noise=a.wall_noise, min_volume_fraction=a.min_volume_fraction,
-            subset=a.subset, progress=not a.no_progress,
+            subset=a.subset, progress=not a.no_progress, **family,
         )
     except ValueError as exc:
         p.error(str(exc))

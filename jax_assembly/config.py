@@ -112,6 +112,15 @@ class DataConfig:
     generate: bool = True            # generate the synthetic benchmark if root/subset is missing
     num_shapes: int = 120            # objects generated (all splits)
     categories: Tuple[str, ...] = () # categories generated (empty: all of jax_assembly.data.shapes.CATEGORIES)
+    families: Tuple[str, ...] = ()   # shape families with no category generated beside the num_shapes category
+                                     # shapes (jax_assembly.data.families.FAMILIES; canonical pose "none")
+    family_shapes: int = 20          # shapes per family
+    family_params: Tuple[str, ...] = ()  # "Family.name=value" overrides of the families' parameters
+                                     # (jax_assembly.data.families.FAMILY_PARAMS), e.g. ("Blob.amplitude=0.4",);
+                                     # --set splits on commas, so a list of names needs the literal form:
+                                     # --set 'data.family_params=("Primitives.kinds=box,sphere",)'
+    heldout_families: Tuple[str, ...] = ()  # families (or categories) of the benchmark whose every shape goes to
+                                     # the "heldout" split instead of train/val/test: transfer to an unseen generator
     cuts_per_shape: int = 4          # samples per object
     val_fraction: float = 0.1        # objects per category held out for model selection (val split)
     test_fraction: float = 0.2       # objects per category held out for reporting (test split); 0: none

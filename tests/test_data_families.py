@@ -209,3 +209,33 @@ def test_bad_benchmark_family_options_are_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="held-out 'Shell' is not a family or category"):
         gen.generate_benchmark("mating", tmp_path, 0, families=["Blob"], heldout=["Shell"], **kw)
     assert not list(tmp_path.iterdir())  # every check runs before anything is written
+
+
+def test_make_data_help_names_the_families_and_bad_parameters_exit_clearly(capsys, tmp_path):
+    from jax_assembly.cli import make_data_main
+
+    with pytest.raises(SystemExit) as done:
+        make_data_main(["--help"])
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    for name in fam.FAMILIES:
+        assert f"  {name} " in text and fam.FAMILY_DOCS[name] in text
+    assert "[pose: none]" in text and "amplitude=0.25 (0..0.6)" in text
+    for argv, msg in ((["--family-param", "Blob.amplitude=2"], "Blob: parameter 'amplitude'=2.0 is not allowed"),
+                      (["--heldout", "Shell"], "held-out 'Shell' is not a family or category")):
+        with pytest.raises(SystemExit) as bad:
+            make_data_main(["--task", "mating", "--out", str(tmp_path), "--families", "Blob", "--no-progress"] + argv)
+        assert bad.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_data_config_families_reach_the_generator():
+    from jax_assembly.config import Config, override
+    from jax_assembly.train.data import family_options
+
+    assert family_options(Config().data) == {}  # a config without families generates what it did before
+    cfg = override(Config(), ["data.families=Blob,Shell", "data.heldout_families=Shell",
+                              "data.family_params=Blob.amplitude=0.4", "data.family_shapes=3"])
+    assert family_options(cfg.data) == {"families": ("Blob", "Shell"), "family_shapes": 3,
+                                        "family_params": {"Blob": {"amplitude": 0.4}}, "heldout": ("Shell",)}
+    with pytest.raises(ValueError, match="data.family_params is set but data.families names no family"):
+        family_options(override(Config(), ["data.family_params=Blob.amplitude=0.4"]).data)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..config import DataConfig
 
-__all__ = ["ensure_benchmark", "open_split", "DatasetBatchSource", "pad_batch", "eval_batches"]
+__all__ = ["ensure_benchmark", "family_options", "open_split", "DatasetBatchSource", "pad_batch", "eval_batches"]
 
 
 def _split_file(dcfg: DataConfig, split: str) -> str:
@@ -24,6 +24,7 @@ def ensure_benchmark(dcfg: DataConfig, log: Callable[[str], None] = print, progr
 
     root = os.path.abspath(dcfg.root)
     splits = ("train", "val", "test") if dcfg.test_fraction > 0 else ("train", "val")
+    splits += ("heldout",) if dcfg.heldout_families else ()
     done = all(os.path.isfile(_split_file(dcfg, s)) for s in splits)
     if not dcfg.generate:
         if not done and dcfg.layout in ("auto", "breaking_bad"):
@@ -40,10 +41,27 @@ def ensure_benchmark(dcfg: DataConfig, log: Callable[[str], None] = print, progr
         dcfg.task, root, num_shapes=dcfg.num_shapes, seed=dcfg.gen_seed, cuts_per_shape=dcfg.cuts_per_shape,
         min_parts=dcfg.min_parts, max_parts=dcfg.max_parts, val_fraction=dcfg.val_fraction,
         test_fraction=dcfg.test_fraction, categories=list(dcfg.categories) or None,
-        subset=dcfg.subset_name, progress=progress and not done)
+        subset=dcfg.subset_name, progress=progress and not done, **family_options(dcfg))
     if not done:
         log(str(report))
     return root
+
+
+def family_options(dcfg: DataConfig) -> dict:
+    """The shape-family arguments of :func:`~jax_assembly.data.generate_benchmark` set in ``dcfg``
+    (none when it names no family and holds nothing out, so such a config generates what it did
+    before the families existed)."""
+    from ..data.families import parse_family_params
+
+    out = {}
+    if dcfg.families:
+        out.update(families=tuple(dcfg.families), family_shapes=dcfg.family_shapes,
+                   family_params=parse_family_params(dcfg.family_params))
+    elif dcfg.family_params:
+        raise ValueError("data.family_params is set but data.families names no family")
+    if dcfg.heldout_families:
+        out["heldout"] = tuple(dcfg.heldout_families)
+    return out
 
 
 def open_split(dcfg: DataConfig, split: str, *, seed: int = 0, rotation: str | None = None, limit: int = 0):
