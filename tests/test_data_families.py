@@ -13,7 +13,7 @@ from jax_assembly.data import families as fam
 from jax_assembly.data import fracture as fr
 from jax_assembly.data import generate as gen
 from jax_assembly.data import load_breaking_bad
-from jax_assembly.data.meshutil import read_obj, to_arrays
+from jax_assembly.data.meshutil import read_obj, to_arrays, volume_centroid
 
 COARSE = {  # few facets: cheap shapes that still exercise every builder's booleans
     "Primitives": {"count": 3, "segments": 8},
@@ -45,7 +45,10 @@ def test_family_shape_is_deterministic_by_seed_and_normalised(family):
     verts, faces = a
     mesh = trimesh.Trimesh(verts, faces, process=False)
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
-    np.testing.assert_allclose((verts.max(0) - verts.min(0)).max(), 1.0, atol=1e-9)
+    # normalised where it was built (largest side 1), then turned: its bounding box still holds a
+    # segment of length 1 and lies in the turned unit-side box, so 1/sqrt(3) <= largest side <= sqrt(3)
+    assert 3 ** -0.5 - 1e-9 <= (verts.max(0) - verts.min(0)).max() <= 3 ** 0.5 + 1e-9
+    np.testing.assert_allclose(volume_centroid(verts, faces), 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("family", fam.FAMILIES)
@@ -102,12 +105,13 @@ def bench(tmp_path_factory):
 
 
 def test_family_pieces_are_watertight_and_their_volumes_sum_to_the_whole(bench):
-    """Tolerance: a file stores 8 significant digits, so each coordinate (|x| <= 1) moves by at
-    most 5e-9, and a closed mesh's volume by at most that times its area; the pieces' sum and
-    the object differ by at most 5e-9 * (pieces' area + object's area). Boolean debris below
-    CRUMB_FRACTION of the volume is dropped, at most one per piece: max_parts * 1e-6 * V more.
-    The bound is 2e-6 of the volume or more; over 72 samples of the six families at their default
-    parameters the largest error was 2.9e-8 of the volume."""
+    """Tolerance: a file stores 8 significant digits, so a coordinate below 10^e in magnitude
+    moves by at most 0.5 * 10^(e - 8) (5e-9 below 1, 5e-8 below 10), and a closed mesh's volume by
+    at most that times its area: the pieces' sum and the object differ by at most that times
+    (pieces' area + object's area). Boolean debris below CRUMB_FRACTION of the volume is dropped,
+    at most one per piece: max_parts * 1e-6 * V more. The bound is 2e-6 of the volume or more;
+    over 144 samples of the six families at their default parameters (2 shapes x 6 samples x 2
+    tasks) the largest error was 5.8e-7 of the volume, a fracture whose seams left debris."""
     root, reports = bench
     assert all(not r.failed for r in reports.values())
     seen = set()
@@ -122,7 +126,8 @@ def test_family_pieces_are_watertight_and_their_volumes_sum_to_the_whole(bench):
                 assert mesh.is_watertight and mesh.is_winding_consistent and mesh.body_count == 1, sdir
                 vols.append(mesh.volume)
                 areas.append(mesh.area)
-            bound = 5e-9 * (sum(areas) + whole.area) + len(vols) * fr.CRUMB_FRACTION * whole.volume
+            digit = 0.5 * 10.0 ** (np.floor(np.log10(np.abs(whole.vertices).max())) + 1 - 8)
+            bound = digit * (sum(areas) + whole.area) + len(vols) * fr.CRUMB_FRACTION * whole.volume
             assert abs(sum(vols) - whole.volume) <= bound, (sdir, sum(vols), whole.volume, bound)
             if family in fam.FAMILIES:
                 assert meta["family"] == family and meta["canonical_pose"] == "none"

@@ -6,9 +6,11 @@ revolved random profiles, extruded random polygons with holes and bevels, smooth
 thin-walled shells and joined pairs of primitives. Each family is a small function of a
 ``numpy.random.Generator`` and a few parameters (:data:`FAMILY_PARAMS`: default, allowed range or
 names); :func:`make_family_shape` validates the parameters (a ``ValueError`` naming the
-parameter and what it allows), builds the solid with manifold3d booleans, turns it by a Haar
-random rotation drawn from the same generator and normalises it like the categories (volume
-centroid at the origin, largest bounding-box side 1).
+parameter and what it allows), builds the solid with manifold3d booleans, normalises it like
+the categories in the frame it was built in (volume centroid at the origin, largest
+bounding-box side 1, so lengths such as a shell's wall thickness are final), and turns it about
+its centroid by a Haar random rotation drawn from the same generator (its bounding box in the
+stored frame is then between 1/sqrt(3) and sqrt(3) on its largest side).
 
 These shapes have no canonical pose: :data:`FAMILY_POSE_RULES` says ``"none"`` for each. The
 random rotation makes that literal: the frame a shape is stored in is a uniformly random turn
@@ -350,7 +352,7 @@ FAMILY_PARAMS: dict[str, dict[str, Param]] = {
     },
     "Joined": {
         "joints": Param(_JOINTS, choices=_JOINTS, doc="how the bars meet"),
-        "width": Param(0.22, 0.1, 0.4, doc="bar thickness over its length"),
+        "width": Param(0.22, 0.12, 0.4, doc="bar thickness over its length"),
         "bars": Param(("box", "cylinder", "wedge"), choices=("box", "cylinder", "wedge"), doc="bar cross-sections"),
         "segments": Param(20, 8, 64, integer=True, doc="facets around round bars"),
     },
@@ -444,8 +446,10 @@ def parse_family_params(assignments) -> dict[str, dict]:
 def make_family_shape(family: str, rng: np.random.Generator, params: dict | None = None) -> mf.Manifold:
     """Draw one watertight solid of ``family`` (see :data:`FAMILY_DOCS`).
 
-    The solid is turned by a Haar-random rotation (its canonical pose is ``"none"``) and
-    normalised: volume centroid at the origin, largest bounding-box side 1. A draw that is not
+    The solid is normalised in the frame it was built in (volume centroid at the origin, largest
+    bounding-box side 1) and then turned about its centroid by a Haar-random rotation (its
+    canonical pose is ``"none"``; rotation keeps every length, so walls keep their thickness). A
+    draw that is not
     one closed solid as written to OBJ is redrawn from ``rng``; ``RuntimeError`` after
     :data:`MAX_DRAWS` draws. ``ValueError`` for an unknown family or a bad parameter.
     """
@@ -462,7 +466,7 @@ def make_family_shape(family: str, rng: np.random.Generator, params: dict | None
         if len(parts) != 1:
             problem = f"{len(parts)} components"
             continue
-        solid = normalize_solid(_turned(solid, rot))
+        solid = _turned(normalize_solid(solid), rot)
         problem = written_mesh_problem(*to_arrays(solid))
         if not problem:
             return solid
