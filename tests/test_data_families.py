@@ -244,3 +244,27 @@ def test_data_config_families_reach_the_generator():
                                         "family_params": {"Blob": {"amplitude": 0.4}}, "heldout": ("Shell",)}
     with pytest.raises(ValueError, match="data.family_params is set but data.families names no family"):
         family_options(override(Config(), ["data.family_params=Blob.amplitude=0.4"]).data)
+
+
+@pytest.mark.parametrize("base", ["ellipsoid", "box", "cylinder"])
+def test_shell_walls_are_at_least_their_thickness(base):
+    """Rays from the cavity's centre cross the wall from the cavity to the outside: every such
+    crossing (but those leaving through the opening's rim) is at least ``thickness`` long, and
+    normalisation keeps the scale (largest side 1)."""
+    params = {"thickness": 0.05, "bases": (base,), "segments": 16}
+    built = fam._shell(np.random.default_rng(3), **fam.resolve_params("Shell", params))
+    final = fam.make_family_shape("Shell", np.random.default_rng(3), params)
+    np.testing.assert_allclose(final.volume(), built.volume(), rtol=1e-9)
+    mesh = trimesh.Trimesh(*to_arrays(built), process=False)
+    dirs = np.random.default_rng(0).standard_normal((400, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    locs, rays, _ = mesh.ray.intersects_location(np.zeros_like(dirs), dirs, multiple_hits=True)
+    top = mesh.vertices[:, 2].max()  # the opening's plane: a ray leaving through the rim is cut short
+    crossings = 0
+    for r in range(len(dirs)):
+        hits = locs[rays == r]
+        d = np.linalg.norm(hits, axis=1)
+        if len(d) == 2 and abs(hits[np.argmax(d), 2] - top) > 1e-9:  # through the wall, not the rim
+            assert d.max() - d.min() >= 0.05 * (1 - 1e-6), (r, d)
+            crossings += 1
+    assert crossings > 100

@@ -252,8 +252,9 @@ _SHELL_BASES = ("ellipsoid", "box", "cylinder")
 
 def _shell(rng, thickness, bases, openings, segments):
     """A thin-walled shell: a convex base solid (largest side 1) minus a copy of it scaled
-    about its centre so that the wall is at least ``thickness`` thick everywhere (for a convex
-    body the gap to a copy scaled by ``s`` is at least ``(1 - s)`` times its inradius), opened by
+    about its centre so that the wall is at least ``thickness`` thick everywhere (a point of a
+    convex body's copy scaled by ``s`` about a centre at distance ``r`` from every face plane lies
+    at least ``(1 - s) r`` inside the body), opened by
     ``openings`` planar cuts (one at the top; two: top and bottom, a tube)."""
     base = str(rng.choice(bases))
     ext = np.array([1.0, _u(rng, 0.45, 1.0), _u(rng, 0.45, 1.0)])
@@ -264,7 +265,10 @@ def _shell(rng, thickness, bases, openings, segments):
     else:
         ext[1] = ext[0]
         outer = mf.Manifold.cylinder(ext[2], 0.5, -1.0, segments, True)
-    inradius = 0.5 * float(ext.min())
+    verts, faces = to_arrays(outer)  # the facetted solid's own inradius about its centre (the origin)
+    a, b, c = (verts[faces[:, i]] for i in range(3))
+    normals = np.cross(b - a, c - a)
+    inradius = float((np.einsum("ij,ij->i", normals, a) / np.linalg.norm(normals, axis=1)).min())
     scale = 1.0 - thickness / inradius
     inner = outer.scale((scale, scale, scale))
     solid = outer - inner
