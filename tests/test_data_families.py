@@ -268,3 +268,14 @@ def test_shell_walls_are_at_least_their_thickness(base):
             assert d.max() - d.min() >= 0.05 * (1 - 1e-6), (r, d)
             crossings += 1
     assert crossings > 100
+
+
+def test_generation_cost_counts_what_it_generated():
+    from jax_assembly.data.cost import measure
+
+    result = measure(shapes_per_family=1, cuts_per_shape=2, names=["Joined"], wall_shapes=0, log=lambda _: None)
+    assert [(r["name"], r["task"], r["shapes"], r["samples_written"] + r["samples_failed"]) for r in result["rows"]] == [
+        ("Joined", "mating", 1, 2), ("Joined", "fracture", 1, 2)]
+    for r in result["rows"]:
+        assert r["samples_per_second"] > 0 and r["seconds"] > 0 and r["seconds_per_shape_draw"] > 0
+    assert result["fracture_walls"] == [] and result["machine"]["cpus"] >= 1

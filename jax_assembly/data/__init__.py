@@ -9,10 +9,13 @@ Main entry points:
   contract (``points``, ``mask``, ``rot``, ``trans``, ``num_parts``, ``category``,
   ``sample_id``).
 * :func:`read_fragment` - read one mesh or point-cloud fragment file.
+* :func:`make_shape` (the 14 categories) and :func:`make_family_shape` (the shape families
+  with no category, :data:`FAMILIES`) - draw one watertight solid.
 
 Modules: ``errors`` (the exceptions), ``fragment_files`` (reading, sampling, the mesh cache),
 ``dataset`` (:class:`AssemblyDataset`: per-epoch poses and batches), ``layouts`` (the folder
-layouts), and the generator's ``shapes``, ``cuts``, ``fracture``, ``generate``, ``meshutil``.
+layouts), and the generator's ``shapes``, ``families``, ``cuts``, ``fracture``, ``generate``,
+``meshutil`` (and ``cost``, its samples-per-second measurement).
 
 The package is pure numpy / trimesh / manifold3d and never imports model or training code.
 """
@@ -22,6 +25,7 @@ from .errors import DataError, DataWarning, LayoutError, MeshError, PartCountErr
 from .fragment_files import FRAGMENT_SUFFIXES, MESH_SUFFIXES, POINT_SUFFIXES, Fragment, read_fragment, sample_fragment
 from .layouts import load_breaking_bad, load_fragment_folders, load_nsm, open_dataset
 from .shapes import CATEGORIES, make_shape
+from .families import FAMILIES, make_family_shape
 
 __all__ = [
     "AssemblyDataset",
@@ -31,6 +35,7 @@ __all__ = [
     "ROTATION_MODES",
     "SampleRecord",
     "CATEGORIES",
+    "FAMILIES",
     "DEFAULTS",
     "DataError",
     "DataWarning",
@@ -48,6 +53,7 @@ __all__ = [
     "load_fragment_folders",
     "load_nsm",
     "make_shape",
+    "make_family_shape",
     "open_dataset",
     "random_rotations",
     "read_fragment",

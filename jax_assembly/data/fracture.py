@@ -35,7 +35,6 @@ from .meshutil import components, from_arrays, to_arrays, written_mesh_problem
 __all__ = ["CRUMB_FRACTION", "FractureError", "interior_points", "noisy_halfspace", "voronoi_pieces", "next_merge", "fracture"]
 
 _NOISE_GRID_MAX = 64
-_ROUGH_GRID_MAX = 96
 ROUGH_WAVES = 6
 """Waves of the fine octave of a rough wall (``roughness > 0``)."""
 ROUGH_RATIO = 4.0
@@ -82,7 +81,7 @@ def noisy_halfspace(point_3, normal_3, cover_Mx3, amplitude: float, wavelength: 
     ``h`` is a sum of a few random plane waves of about ``wavelength``; ``(u, v)`` are
     coordinates in the plane through ``point`` with normal ``normal``. With ``roughness > 0``
     a second octave of :data:`ROUGH_WAVES` waves of about ``wavelength / ROUGH_RATIO`` and
-    amplitude ``roughness`` is added (drawn after the first, on a finer grid): a rough wall.
+    amplitude ``roughness`` is added (drawn after the first, on a grid as fine as the cap allows): a rough wall.
     The solid is bounded: a heightfield prism over a square window that covers the points
     ``cover`` (projected onto the plane, plus a margin) and reaches deeper than all of them.
     """
@@ -92,7 +91,9 @@ def noisy_halfspace(point_3, normal_3, cover_Mx3, amplitude: float, wavelength: 
     centre = 0.5 * (local[:, :2].min(0) + local[:, :2].max(0))
     half = 0.5 * float((local[:, :2].max(0) - local[:, :2].min(0)).max()) + margin
     if roughness > 0:
-        n_grid = int(np.clip(np.ceil(2 * half / (wavelength / ROUGH_RATIO / 6)), 8, _ROUGH_GRID_MAX))
+        # the same cap as a smooth wall's grid (a fine octave is then about 3 grid steps long on a
+        # unit object: rough, and half the cost of a 96-step grid)
+        n_grid = int(np.clip(np.ceil(2 * half / (wavelength / ROUGH_RATIO / 6)), 8, _NOISE_GRID_MAX))
     else:
         n_grid = int(np.clip(np.ceil(2 * half / (wavelength / 8)), 8, _NOISE_GRID_MAX))
     lin = np.linspace(-half, half, n_grid)
