@@ -102,14 +102,18 @@ def linear_apply(params, x_xCx3, vec_axis=-1):
 
 
 # ----------------------------------------------------------------------------- leaky relu
-def _leaky(x, d, negative_slope, vec_axis):
+def _leaky(x, d, negative_slope, vec_axis, eps):
     dot = jnp.sum(x * d, axis=vec_axis, keepdims=True)
     d_sq = jnp.sum(d * d, axis=vec_axis, keepdims=True)
-    return x - (1.0 - negative_slope) * jnp.minimum(dot, 0.0) / (d_sq + EPS) * d
+    return x - (1.0 - negative_slope) * jnp.minimum(dot, 0.0) / (d_sq + _eps(eps)) * d
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def directional_leaky_relu(x_xCx3, d_xDx3, negative_slope=0.2, vec_axis=-1):
+def _eps(eps):
+    return EPS if eps is None else eps
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def directional_leaky_relu(x_xCx3, d_xDx3, negative_slope=0.2, vec_axis=-1, eps=None):
     """VN leaky ReLU of ``x`` against learned directions ``d`` (``D == C`` or ``D == 1``).
 
     Where ``<x, d> >= 0`` the vector passes; otherwise its component along ``d`` is
@@ -117,19 +121,19 @@ def directional_leaky_relu(x_xCx3, d_xDx3, negative_slope=0.2, vec_axis=-1):
     ``x - (1 - slope) * min(<x, d>, 0) / (|d|^2 + eps) * d``, which is the same
     function with one multiply-add per element. The hand-written VJP recomputes
     the per-vector scalars from ``(x, d)`` in one fused pass (measured 2x faster
-    than autodiff on CPU).
+    than autodiff on CPU). ``eps`` (default :data:`EPS`) is added to ``|d|^2``.
     """
-    return _leaky(x_xCx3, d_xDx3, negative_slope, vec_axis)
+    return _leaky(x_xCx3, d_xDx3, negative_slope, vec_axis, eps)
 
 
-def _leaky_fwd(x, d, negative_slope, vec_axis):
-    return _leaky(x, d, negative_slope, vec_axis), (x, d)
+def _leaky_fwd(x, d, negative_slope, vec_axis, eps):
+    return _leaky(x, d, negative_slope, vec_axis, eps), (x, d)
 
 
-def _leaky_bwd(negative_slope, vec_axis, res, g):
+def _leaky_bwd(negative_slope, vec_axis, eps, res, g):
     x, d = res
     t = jnp.sum(x * d, axis=vec_axis, keepdims=True)
-    q = jnp.sum(d * d, axis=vec_axis, keepdims=True) + EPS
+    q = jnp.sum(d * d, axis=vec_axis, keepdims=True) + _eps(eps)
     s = jnp.where(t < 0, (1.0 - negative_slope) / q, 0.0)   # d out / d(projection), per vector
     gd = jnp.sum(g * d, axis=vec_axis, keepdims=True)
     s_gd, s_t = s * gd, s * t
@@ -149,10 +153,10 @@ def leaky_relu_init(key, c, share=False):
     return {"dir": _uniform(key, (1 if share else c, c), c)}
 
 
-def leaky_relu_apply(params, x_xCx3, negative_slope=0.2, vec_axis=-1):
+def leaky_relu_apply(params, x_xCx3, negative_slope=0.2, vec_axis=-1, eps=None):
     """Standalone VN leaky ReLU: directions ``d = U x`` from the layer input itself."""
     d = _mix(params["dir"], x_xCx3, vec_axis)
-    return directional_leaky_relu(x_xCx3, d, negative_slope, vec_axis)
+    return directional_leaky_relu(x_xCx3, d, negative_slope, vec_axis, eps)
 
 
 # ----------------------------------------------------------------------------- norm

@@ -159,7 +159,7 @@ class Fixture:
         self.meta[name] = dict(meta, modes=list(modes), n_outputs=len(weights))
 
     def _put(self, key, t, half=False):
-        a = t.detach().cpu().numpy()
+        a = t.detach().cpu().numpy().copy()   # a state-dict tensor changes in place in train mode
         if half:
             h = a.astype(np.float16)
             assert np.array_equal(h.astype(a.dtype), a), key

@@ -1,0 +1,295 @@
+"""The public release's networks in this project: its weights in this project's parameter
+layout, and its forward passes built from this project's layers.
+
+Converter (numpy only, no torch)
+--------------------------------
+:func:`from_release` turns a release state dict (``{name: array}``, e.g. ``{k: v.numpy() for
+k, v in module.state_dict().items()}``) of one release module into ``(params, stats)``:
+``params`` in the layout this project's layers read (:mod:`jax_assembly.vn`, the VN-DGCNN of
+:mod:`jax_assembly.model.encoder`, the MLP pose head of :mod:`jax_assembly.model.heads`), and
+``stats`` the batch-norm running averages in the same tree shape as the norm layers (see
+:mod:`jax_assembly.batch_norm`). :func:`to_release` is the inverse. One table per release
+module class (:data:`MODULES`) drives both. A release model's VN_DGCNN (``encoder.*``) and
+Ori_Regressor (``pose_predictor.*``) load with ``prefix="encoder."`` and so on; the VN_DGCNN
+gives ``{"encoder": ..., "g_proj": ...}``, the parameters ``init_params(...)["gen"]`` holds
+under those names for ``encoder="vn"``.
+
+Release-structured forward passes
+---------------------------------
+``*_apply`` below run the release's modules as the release composes them, with batch norm
+(:mod:`jax_assembly.batch_norm`; ``train=True``: statistics of the batch of parts, ``False``:
+the running averages) and the release's epsilon (:data:`RELEASE_EPS`), from this project's
+own layers (``vn.linear_apply``, ``vn.directional_leaky_relu``, ``graph.knn``,
+``graph.edge_linear``, ``vn.mean_pool``, ``correlation.dense_G``). Inputs are batches of parts
+in this project's layout: points ``[B, N, 3]``, vector features ``[B, ..., C, 3]``.
+``tests/test_release_parity.py`` compares them, and this project's own encoder, with the
+release (the fixture of ``scripts/release/make_fixture.py``); docs/research/release-parity.md
+lists what is covered and where this project differs.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import batch_norm, geometry, graph, vn
+from .model.correlation import dense_G
+
+__all__ = ["RELEASE_EPS", "MODULES", "from_release", "to_release", "block_apply", "edge_block_apply",
+           "std_feature_apply", "vn_dgcnn_apply", "ori_regressor_apply", "mlp_decoder_apply", "release_rotation",
+           "pose_losses"]
+
+RELEASE_EPS = 1e-9
+"""``EPS`` of the release's ``vn_layers.py``: added to ``|d|^2`` in its leaky ReLU and to the
+vector norms in its batch norm (this project's :data:`jax_assembly.vn.EPS` is 1e-6)."""
+SLOPE = 0.2
+
+
+# ----------------------------------------------------------------------------- tables
+# Each entry: (release name, "p" | "s" (params or running statistics), path in the tree, transpose).
+def _bn(rel, ppath, spath):
+    """A batch norm: its affine map at ``ppath`` (``gamma``, ``beta``), its running stats at ``spath``."""
+    return [(rel + "weight", "p", ppath + ("gamma",), False), (rel + "bias", "p", ppath + ("beta",), False),
+            (rel + "running_mean", "s", spath + ("mean",), False), (rel + "running_var", "s", spath + ("var",), False)]
+
+
+def _vn_block(rel, path):
+    """VNLinearLeakyReLU -> vn.block_init's ``{"lin", "dir", "norm"}``; its running stats at ``path``."""
+    return [(rel + "map_to_feat.weight", "p", path + ("lin", "w"), False),
+            (rel + "map_to_dir.weight", "p", path + ("dir", "w"), False)] + _bn(rel + "batchnorm.bn.", path + ("norm",), path)
+
+
+def _std(rel, path):
+    return _vn_block(rel + "vn1.", path + ("b1",)) + _vn_block(rel + "vn2.", path + ("b2",)) + [
+        (rel + "vn_lin.weight", "p", path + ("frame", "w"), False)]
+
+
+def _dense(rel, path):
+    return [(rel + "weight", "p", path + ("kernel",), True), (rel + "bias", "p", path + ("bias",), False)]
+
+
+def _mlp_bn(rel, path):
+    """``nn.BatchNorm1d`` of an MLP -> a Flax LayerNorm's ``{"scale", "bias"}`` (its stats at ``path``)."""
+    return [(rel + "weight", "p", path + ("scale",), False), (rel + "bias", "p", path + ("bias",), False),
+            (rel + "running_mean", "s", path + ("mean",), False), (rel + "running_var", "s", path + ("var",), False)]
+
+
+def _vn_dgcnn():
+    e = ("encoder",)
+    entries = []
+    for i in range(1, 7):
+        entries += _vn_block(f"conv{i}.", e + (f"conv{i}",))
+    entries += _std("VnInv.", e + ("std",))
+    entries += [("linear0.weight", "p", ("g_proj", "w"), False), ("linear0.bias", "p", ("g_proj", "b"), False)]
+    return entries
+
+
+def _ori_regressor():
+    """Ori_Regressor -> the MLP pose head's tree (``MLPPoseHead((512, 256), 128)``)."""
+    return (_dense("fc_layers.0.", ("Dense_0",)) + _mlp_bn("fc_layers.1.", ("LayerNorm_0",))
+            + _dense("fc_layers.3.", ("Dense_1",)) + _mlp_bn("fc_layers.4.", ("LayerNorm_1",))
+            + [e for head in ("rot", "trans") for e in
+               _dense(f"{head}_head.0.", (head, "Dense_0")) + _mlp_bn(f"{head}_head.1.", (head, "LayerNorm_0"))
+               + _dense(f"{head}_head.3.", (head, "Dense_1"))])
+
+
+MODULES = {
+    "VNLinear": [("map_to_feat.weight", "p", ("w",), False)],
+    "VNLeakyReLU": [("map_to_dir.weight", "p", ("dir",), False)],
+    "VNMaxPool": [("map_to_dir.weight", "p", ("dir",), False)],
+    "VNBatchNorm": _bn("bn.", (), ()),
+    "VNLinearLeakyReLU": _vn_block("", ()),
+    "VNStdFeature": _std("", ()),
+    "VN_DGCNN": _vn_dgcnn(),
+    "Ori_Regressor": _ori_regressor(),
+    "MLPDecoder": _dense("fc_layers.0.", ("Dense_0",)) + _mlp_bn("fc_layers.1.", ("BatchNorm_0",))
+                  + _dense("fc_layers.3.", ("Dense_1",)),
+}
+"""Per release module class: ``(release name, "p" | "s", tree path, transposed)`` for every array."""
+
+_IDENTITY = {"gamma": 1.0, "beta": 0.0, "scale": 1.0, "bias": 0.0, "mean": 0.0, "var": 1.0}
+
+
+def _set(tree, path, value):
+    for key in path[:-1]:
+        tree = tree.setdefault(key, {})
+    tree[path[-1]] = value
+
+
+def _get(tree, path):
+    for key in path:
+        tree = tree[key]
+    return tree
+
+
+def from_release(state_dict, cls, prefix=""):
+    """``(params, stats)`` of the release module ``cls`` (a key of :data:`MODULES`) from its state
+    dict (``prefix`` + the module's own names). Arrays become float32 numpy arrays (``jnp.asarray``
+    them, or pass them to jitted functions as they are). A module whose batch norms were removed
+    (no ``*.bn.*`` / norm entries) gets identity norm parameters and running statistics (mean 0,
+    variance 1), which is what this project's stateless norm layers expect to find."""
+    if cls not in MODULES:
+        raise KeyError(f"no converter for release module {cls!r}; known: {sorted(MODULES)}")
+    trees = {"p": {}, "s": {}}
+    missing = []
+    for name, kind, path, transpose in MODULES[cls]:
+        key = prefix + name
+        if key not in state_dict:
+            if path[-1] in _IDENTITY and (".bn." in key or key.startswith("bn.")):
+                missing.append((kind, path))
+                continue
+            raise KeyError(f"release state dict has no {key!r} (module {cls}, prefix {prefix!r})")
+        a = np.asarray(state_dict[key], np.float32)
+        _set(trees[kind], path, np.ascontiguousarray(a.T) if transpose else a)
+    for kind, path in missing:   # identity norms, sized like the layer they normalise
+        width = _norm_width(trees["p"], path[:-2] if kind == "p" else path[:-1])
+        _set(trees[kind], path, np.full((width,), _IDENTITY[path[-1]], np.float32))
+    return trees["p"], trees["s"]
+
+
+def _norm_width(params, block_path):
+    """Channels normalised by the norm of the VN block at ``block_path``: its output width."""
+    owner = _get(params, block_path)
+    if "lin" in owner:
+        return owner["lin"]["w"].shape[0]
+    raise KeyError(f"cannot size the missing norm of {block_path}")
+
+
+def to_release(params, stats, cls, prefix=""):
+    """The inverse of :func:`from_release`: a release state dict ``{name: float32 array}``
+    (batch norms also get ``num_batches_tracked = 0``), loadable with
+    ``module.load_state_dict({k: torch.from_numpy(v) for k, v in sd.items()})``."""
+    if cls not in MODULES:
+        raise KeyError(f"no converter for release module {cls!r}; known: {sorted(MODULES)}")
+    out = {}
+    for name, kind, path, transpose in MODULES[cls]:
+        a = np.asarray(_get(params if kind == "p" else stats, path), np.float32)
+        out[prefix + name] = np.ascontiguousarray(a.T) if transpose else a
+        if name.endswith("running_var"):
+            out[prefix + name[:-len("running_var")] + "num_batches_tracked"] = np.asarray(0, np.int64)
+    return out
+
+
+# ----------------------------------------------------------------------------- forward passes
+def _vn_bn(params, stats, y, train, mask):
+    return batch_norm.vn_apply(params, stats, y, train, mask, norm_eps=RELEASE_EPS)
+
+
+def _leaky(y, d):
+    return vn.directional_leaky_relu(y, d, SLOPE, -1, RELEASE_EPS)
+
+
+def block_apply(params, stats, x_xCx3, train, mask=None):
+    """VNLinearLeakyReLU: ``leaky(bn(W x), U x)`` with the batch norm's statistics over every
+    leading axis of ``x`` (``[B, ..., C, 3]``) -> ``(out, new_stats)``."""
+    y, s = _vn_bn(params["norm"], stats, vn.linear_apply(params["lin"], x_xCx3), train, mask)
+    return _leaky(y, vn.linear_apply(params["dir"], x_xCx3)), s
+
+
+def edge_block_apply(params, stats, x_BxNxCx3, idx_BxNxk, train, mask=None):
+    """VNLinearLeakyReLU on the edge features ``[x_j - x_i, x_i]`` of the kNN graphs ``idx``,
+    both maps applied before the gather (``graph.edge_linear``) -> ``([B, N, k, O, 3], new_stats)``."""
+    edge = jax.vmap(graph.edge_linear, in_axes=(None, 0, 0))
+    y, s = _vn_bn(params["norm"], stats, edge(params["lin"]["w"], x_BxNxCx3, idx_BxNxk), train, mask)
+    return _leaky(y, edge(params["dir"]["w"], x_BxNxCx3, idx_BxNxk)), s
+
+
+def std_feature_apply(params, stats, x_BxCx3, train, mask=None):
+    """VNStdFeature (``normalize_frame=False``): ``(x Z^T [B, C, 3], Z [B, 3, 3], new_stats)``,
+    the frame ``Z``'s rows its three vectors (the release returns ``Z^T``)."""
+    z, s1 = block_apply(params["b1"], stats["b1"], x_BxCx3, train, mask)
+    z, s2 = block_apply(params["b2"], stats["b2"], z, train, mask)
+    frame = vn.linear_apply(params["frame"], z)
+    return jnp.einsum("...cd,...kd->...ck", x_BxCx3, frame), frame, {"b1": s1, "b2": s2}
+
+
+def vn_dgcnn_apply(params, stats, pts_BxNx3, k, train, mask_B=None):
+    """VN_DGCNN on a batch of parts -> ``(F [B, f, 3], G [B, f, f], inv [B, f, 3], new_stats)``.
+
+    ``params = {"encoder", "g_proj"}`` and ``stats = {"encoder"}`` as :func:`from_release` gives
+    them (the parameter tree ``encoder="vn"`` uses); ``k`` is the release's ``n_knn``. ``mask_B`` keeps padded parts out
+    of the batch statistics.
+    """
+    enc, stats = params["encoder"], stats["encoder"]
+    knn = jax.vmap(functools.partial(graph.knn, k=k))
+    knn_v = jax.vmap(functools.partial(graph.knn_vectors, k=k))
+    new = {}
+    e, new["conv1"] = edge_block_apply(enc["conv1"], stats["conv1"], pts_BxNx3[:, :, None, :], knn(pts_BxNx3),
+                                       train, mask_B)
+    h, new["conv2"] = block_apply(enc["conv2"], stats["conv2"], e, train, mask_B)
+    x1 = jnp.mean(h, axis=2)                                                   # B x N x c x 3
+    e, new["conv3"] = edge_block_apply(enc["conv3"], stats["conv3"], x1, knn_v(x1), train, mask_B)
+    h, new["conv4"] = block_apply(enc["conv4"], stats["conv4"], e, train, mask_B)
+    x2 = jnp.mean(h, axis=2)
+    e, new["conv5"] = edge_block_apply(enc["conv5"], stats["conv5"], x2, knn_v(x2), train, mask_B)
+    x3 = jnp.mean(e, axis=2)
+    h, new["conv6"] = block_apply(enc["conv6"], stats["conv6"], jnp.concatenate([x1, x2, x3], axis=-2), train, mask_B)
+    m = vn.mean_pool(h, axis=1)                                                # B x feat x 3
+    F = jnp.concatenate([m, m], axis=-2)      # the mean over points of [h, mean(h)]
+    inv, _, new["std"] = std_feature_apply(enc["std"], stats["std"], F, train, mask_B)
+    return F, dense_G(params["g_proj"], inv), inv, {"encoder": new}
+
+
+def _dense_apply(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+def _mlp_bn_act(p_dense, p_norm, stats, x, train, mask):
+    y, s = batch_norm.apply({"gamma": p_norm["scale"], "beta": p_norm["bias"]}, stats, _dense_apply(p_dense, x),
+                            train, mask)
+    return jax.nn.leaky_relu(y, SLOPE), s
+
+
+def ori_regressor_apply(params, stats, F_Bxfx3, train, mask_B=None):
+    """Ori_Regressor: ``(r6 [B, 2, 3], t [B, 3], new_stats)``. ``r6`` is the 6-vector scaled to
+    unit length, its rows the two vectors the release orthonormalises
+    (:func:`release_rotation`). ``params`` in the MLP pose head's layout (:func:`from_release`),
+    with batch norm where that head has LayerNorm."""
+    x = F_Bxfx3.reshape(F_Bxfx3.shape[0], -1)
+    new = {"rot": {}, "trans": {}}
+    h, new["LayerNorm_0"] = _mlp_bn_act(params["Dense_0"], params["LayerNorm_0"], stats["LayerNorm_0"], x, train, mask_B)
+    h, new["LayerNorm_1"] = _mlp_bn_act(params["Dense_1"], params["LayerNorm_1"], stats["LayerNorm_1"], h, train, mask_B)
+    out = {}
+    for head in ("rot", "trans"):
+        p, s = params[head], stats[head]
+        z, new[head]["LayerNorm_0"] = _mlp_bn_act(p["Dense_0"], p["LayerNorm_0"], s["LayerNorm_0"], h, train, mask_B)
+        out[head] = _dense_apply(p["Dense_1"], z)
+    r6 = out["rot"] / jnp.maximum(jnp.linalg.norm(out["rot"], axis=-1, keepdims=True), 1e-12)
+    return r6.reshape(-1, 2, 3), out["trans"], new
+
+
+def mlp_decoder_apply(params, stats, G_Bxfxf, n_points, train, mask_B=None):
+    """MLPDecoder: the row mean of ``G``, Linear, batch norm, LeakyReLU, Linear ->
+    ``(points [B, n_points, 3], new_stats)``."""
+    h, s = _mlp_bn_act(params["Dense_0"], params["BatchNorm_0"], stats["BatchNorm_0"], jnp.mean(G_Bxfxf, axis=1),
+                       train, mask_B)
+    return _dense_apply(params["Dense_1"], h).reshape(-1, n_points, 3), {"BatchNorm_0": s}
+
+
+def release_rotation(r6_xx2x3):
+    """The release's rotation from its two predicted vectors (rows of ``r6``): Gram-Schmidt with
+    the orthonormal vectors as *rows*, i.e. ``geometry.rotation_6d_to_matrix(r6)`` transposed
+    (this project's MLP head uses the columns)."""
+    r6 = r6_xx2x3.reshape(r6_xx2x3.shape[:-2] + (6,))
+    return jnp.swapaxes(geometry.rotation_6d_to_matrix(r6), -1, -2)
+
+
+def pose_losses(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, rot_loss="geo"):
+    """The release's trained losses: ``(rot [B], trans [B], total)``. Per object, the mean over
+    its valid parts of the geodesic distance (``"geo"``, clipped at 1e-6 as
+    :func:`geometry.geodesic_distance` with ``eps=1e-6``) or the mean absolute difference of the
+    matrices (``"L1"``), and of the squared translation error; ``total`` is the mean over objects
+    of their sum. (This project's :mod:`jax_assembly.losses` average over all valid parts of the
+    batch instead, which weights objects by their number of parts.)"""
+    m = mask_BxP.astype(t_BxPx3.dtype)
+    per_object = lambda v: jnp.sum(v * m, axis=1) / jnp.sum(m, axis=1)
+    if rot_loss == "geo":
+        r = geometry.geodesic_distance(R_gt, R_BxPx3x3, eps=1e-6)
+    elif rot_loss == "L1":
+        r = jnp.mean(jnp.abs(R_gt - R_BxPx3x3), axis=(-2, -1))
+    else:
+        raise ValueError(f"unknown rot_loss {rot_loss!r}; expected 'geo' or 'L1'")
+    rot, trans = per_object(r), per_object(jnp.sum((t_gt - t_BxPx3) ** 2, axis=-1))
+    return rot, trans, jnp.mean(rot + trans)

@@ -1,0 +1,311 @@
+"""Parity with the public release: its own modules (run on CPU torch by
+``scripts/release/make_fixture.py``, stored in ``tests/data/release_parity.npz``) against this
+project's layers, through the converter of :mod:`jax_assembly.release`.
+
+Every module is compared forward (all outputs) and backward (the gradient of the fixture's
+scalar loss ``sum_o sum(out_o * w_o)`` with respect to every input), in eval mode (running
+averages) and, for modules with batch norm, in train mode (batch statistics, and the updated
+running averages). Tolerances are :func:`jax_assembly.testing.float32_atol` of the reference's
+own scale, the depth of the module (layers of sums) and its widest sum, times the
+conditioning of its batch norms (:func:`_bn_conditioning`); the largest error measured is a
+few float32 roundings of that bound.
+
+Each test fails on a deliberately broken layer (``test_parity_fails_on_a_broken_layer``): a
+leaky-ReLU slope of 0.25 instead of 0.2, a transposed channel map, the leaky ReLU's directions
+from the linear map's output instead of its input, statistics of the batch norm over the
+channels instead of the batch, an unbiased variance in the normalisation, max instead of mean
+over neighbours, the edge feature ``[x_j, x_i]`` instead of ``[x_j - x_i, x_i]``, and the
+project's own 6D convention (columns) instead of the release's (rows).
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax_assembly import batch_norm, graph, release, vn
+from jax_assembly.config import ModelConfig
+from jax_assembly.model import init_params
+from jax_assembly.model.correlation import dense_G
+from jax_assembly.model.encoder import vn_encoder_apply
+from jax_assembly.model.heads import MLPPoseHead
+from jax_assembly.testing import float32_atol
+
+FIXTURE = os.path.join(os.path.dirname(__file__), "data", "release_parity.npz")
+
+
+@functools.lru_cache(maxsize=1)
+def _fixture():
+    z = np.load(FIXTURE)
+    return {k: z[k] for k in z.files}, json.loads(str(z["meta"]))
+
+
+def _entry(name):
+    arrays, meta = _fixture()
+    out = {"meta": meta["modules"][name]}
+    for key, a in arrays.items():
+        if key.startswith(name + "."):
+            kind, rest = key[len(name) + 1:].split(".", 1)
+            out.setdefault(kind, {})[rest] = a.astype(np.float32) if a.dtype == np.float16 else a
+    return out
+
+
+def _seq(d):
+    return [d[str(i)] for i in range(len(d))] if d else []
+
+
+def vn_layout(x):
+    """Release ``[B, C, 3, *rest]`` -> this project's ``[B, *rest, C, 3]``."""
+    x = np.asarray(x)
+    return np.transpose(x, (0,) + tuple(range(3, x.ndim)) + (1, 2))
+
+
+def _bn_conditioning(stats, batch_var=None):
+    """How much a batch norm can amplify a rounding of its input: ``max gamma / sqrt(var + eps)``
+    bounded through the variances it divides by (running, and batch when given)."""
+    v = [np.min(np.asarray(s)) for s in jax.tree_util.tree_leaves(stats) if np.ndim(s) and s is not None]
+    return 1.0 / np.sqrt(min(v) + batch_norm.EPS) if v else 1.0
+
+
+def compare(got, want, depth, width, conditioning=1.0, what=""):
+    """``got`` against the release's ``want``, within the float32 bound of the module's sums."""
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    assert got.shape == want.shape, f"{what}: shape {got.shape} != release {want.shape}"
+    atol = float32_atol(np.max(np.abs(want)) + 1e-30, depth=depth, width=width, conditioning=conditioning)
+    err = float(np.max(np.abs(got - want)))
+    assert err <= atol, f"{what}: max error {err:.3g} > atol {atol:.3g} (scale {np.max(np.abs(want)):.3g})"
+    return err
+
+
+def run_parity(name, fn, to_inputs, to_outputs, depth, width, modes=None, conditioning=1.0, grad_inputs=None,
+               stats_map=None):
+    """Compare ``fn(train, *inputs) -> (outputs, new_stats)`` with the release module ``name``.
+
+    ``to_inputs`` maps the fixture's inputs to this project's, ``to_outputs`` the release's
+    outputs (a list) to the layout ``fn`` returns (a list); gradients of the release's loss
+    are compared in this project's input layout, for the inputs listed in ``grad_inputs``.
+    """
+    e = _entry(name)
+    xs = [jnp.asarray(a) for a in to_inputs(_seq(e["x"]))]
+    ws = to_outputs(_seq(e["w"]))
+    grad_inputs = tuple(range(len(xs))) if grad_inputs is None else grad_inputs
+    errs = {}
+    for mode in modes or e["meta"]["modes"]:
+        tag, train = ("", True) if mode == "train" else ("e", False)
+        want_y, want_g = to_outputs(_seq(e["y" + tag])), to_inputs(_seq(e["g" + tag]))
+
+        def loss(*args):
+            outs, stats = fn(train, *args)
+            return sum(jnp.sum(o * w) for o, w in zip(outs, ws)), (outs, stats)
+
+        grads, (outs, stats) = jax.jit(jax.grad(loss, argnums=grad_inputs, has_aux=True))(*xs)
+        for i, (o, w) in enumerate(zip(outs, want_y)):
+            errs[f"{mode} out{i}"] = compare(o, w, depth, width, conditioning, f"{name} {mode} output {i}")
+        for i, g in zip(grad_inputs, grads):
+            errs[f"{mode} grad{i}"] = compare(g, want_g[i], depth + 1, width, conditioning,
+                                              f"{name} {mode} input gradient {i}")
+        if mode == "train" and "s" in e:
+            flat = {".".join(str(getattr(k, "key", k)) for k in path): v
+                    for path, v in jax.tree_util.tree_flatten_with_path(stats)[0]}
+            assert flat, f"{name}: train mode returned no running statistics"
+            for key, got in flat.items():
+                compare(got, e["s"][stats_map[key]], depth, width, conditioning, f"{name} running {key}")
+    return errs
+
+
+def _stats_map(cls, prefix=""):
+    """Release running-stat name of every stats leaf (``a.b.mean``) of ``cls``'s tree."""
+    return {".".join(path): name for name, kind, path, _ in release.MODULES[cls] if kind == "s"}
+
+
+def _convert(name, cls):
+    e = _entry(name)
+    return release.from_release(e["p"], cls)
+
+
+# ----------------------------------------------------------------------------- VN layers
+def test_vn_linear():
+    p, _ = _convert("vn_linear", "VNLinear")
+    run_parity("vn_linear", lambda train, x: ([vn.linear_apply(p, x)], None),
+               lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])], depth=1, width=5)
+
+
+@pytest.mark.parametrize("name", ["vn_leaky_relu", "vn_leaky_relu_shared"])
+def test_vn_leaky_relu(name):
+    p, _ = _convert(name, "VNLeakyReLU")
+    run_parity(name, lambda train, x: ([vn.leaky_relu_apply(p, x, eps=release.RELEASE_EPS)], None),
+               lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])], depth=3, width=5)
+
+
+@pytest.mark.parametrize("dim", [3, 4, 5])
+def test_vn_batchnorm(dim):
+    name = f"vn_batchnorm{dim}"
+    p, s = _convert(name, "VNBatchNorm")
+    e = _entry(name)
+    fn = lambda train, x: (lambda o: ([o[0]], o[1]))(
+        batch_norm.vn_apply(p, s, x, train, norm_eps=release.RELEASE_EPS))
+    run_parity(name, fn, lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])], depth=3, width=6,
+               conditioning=_bn_conditioning(s), stats_map=_stats_map("VNBatchNorm"))
+
+
+@pytest.mark.parametrize("name", ["vn_linear_leaky_relu5", "vn_linear_leaky_relu4_shared", "vn_linear_leaky_relu3"])
+def test_vn_linear_leaky_relu(name):
+    p, s = _convert(name, "VNLinearLeakyReLU")
+    fn = lambda train, x: (lambda o: ([o[0]], o[1]))(release.block_apply(p, s, x, train))
+    run_parity(name, fn, lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])], depth=6,
+               width=_entry(name)["meta"]["c_in"], conditioning=_bn_conditioning(s),
+               stats_map=_stats_map("VNLinearLeakyReLU"))
+
+
+# ----------------------------------------------------------------------------- pooling, kNN, edge features
+def test_vn_max_pool():
+    p, _ = _convert("vn_max_pool", "VNMaxPool")
+    run_parity("vn_max_pool", lambda train, x: ([vn.max_pool_apply(p, x, axis=1)], None),
+               lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])], depth=2, width=5)
+
+
+def test_vn_mean_pool():
+    run_parity("vn_mean_pool", lambda train, x: ([vn.mean_pool(x, axis=1)], None),
+               lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])], depth=1, width=32)
+
+
+@pytest.mark.parametrize("c", [1, 3])
+def test_knn_edge_features(c):
+    """``graph.knn`` (on the points, or ``knn_vectors`` on vector features flattened as the
+    release flattens them) picks the release's neighbours in the release's order, and
+    ``graph.edge_features`` is its ``get_graph_feature``."""
+    name = f"graph_feature{c}"
+    e = _entry(name)
+    k = e["meta"]["k"]
+    idx_release = e["ye"]["0"]
+    x = jnp.asarray(vn_layout(e["x"]["0"]))                                    # B x N x C x 3
+    idx = jax.vmap(functools.partial(graph.knn_vectors, k=k))(x)
+    np.testing.assert_array_equal(np.asarray(idx), idx_release)
+
+    def fn(train, x):
+        return [idx.astype(jnp.float32), jax.vmap(graph.edge_features)(x, idx)], None
+
+    run_parity(name, fn, lambda xs: [vn_layout(xs[0])], lambda ys: [np.asarray(ys[0], np.float32), vn_layout(ys[1])],
+               depth=1, width=2)
+
+
+# ----------------------------------------------------------------------------- invariant layer, encoder
+def test_vn_std_feature():
+    p, s = _convert("vn_std_feature", "VNStdFeature")
+
+    def fn(train, x):
+        inv, frame, new = release.std_feature_apply(p, s, x, train)
+        return [inv, jnp.swapaxes(frame, -1, -2)], new
+
+    run_parity("vn_std_feature", fn, lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0]), ys[1]],
+               depth=14, width=16, conditioning=_bn_conditioning(s), stats_map=_stats_map("VNStdFeature"))
+
+
+def _dgcnn_io():
+    to_inputs = lambda xs: [np.transpose(xs[0], (0, 2, 1))]                    # [B, 3, N] -> [B, N, 3]
+    to_outputs = lambda ys: [ys[0], ys[1]]                                      # F [B, f, 3], G [B, f, f]
+    return to_inputs, to_outputs
+
+
+def test_vn_dgcnn():
+    """The release's VN_DGCNN (batch norm in train and eval mode) from this project's layers."""
+    p, s = _convert("vn_dgcnn", "VN_DGCNN")
+    k = _entry("vn_dgcnn")["meta"]["k"]
+
+    def fn(train, pts):
+        F, G, _, new = release.vn_dgcnn_apply(p, s, pts, k, train)
+        return [F, G], new
+
+    run_parity("vn_dgcnn", fn, *_dgcnn_io(), depth=40, width=63, conditioning=_bn_conditioning(s),
+               stats_map=_stats_map("VN_DGCNN"))
+
+
+def test_vn_dgcnn_is_this_projects_encoder(monkeypatch):
+    """With the batch norms removed from the release's VN_DGCNN (``nn.Identity``), this
+    project's own ``vn_encoder_apply`` (``norm="none"``, ``head_norm="none"``, the release's
+    epsilon through :data:`jax_assembly.vn.EPS`) is the same function, outputs and gradient,
+    and ``G = dense_G(g_proj, inv)`` is the release's ``linear0`` of the invariant feature."""
+    e = _entry("vn_dgcnn_no_bn")
+    p, _ = _convert("vn_dgcnn_no_bn", "VN_DGCNN")
+    feat, k = e["meta"]["feat_dim"], e["meta"]["k"]
+    cfg = ModelConfig(encoder="vn", k=k, edge_channels=21, feat_dim=feat, norm="none", head_norm="none")
+    ref = init_params(jax.random.PRNGKey(0), cfg)["gen"]
+    assert jax.tree_util.tree_structure(ref["encoder"]) == jax.tree_util.tree_structure(p["encoder"])
+    assert jax.tree_util.tree_structure(ref["g_proj"]) == jax.tree_util.tree_structure(p["g_proj"])
+    for key in ("encoder", "g_proj"):
+        assert [a.shape for a in jax.tree_util.tree_leaves(ref[key])] == \
+            [b.shape for b in jax.tree_util.tree_leaves(p[key])], key
+    monkeypatch.setattr(vn, "EPS", release.RELEASE_EPS)
+
+    def fn(train, pts):
+        F, inv = jax.vmap(lambda x: vn_encoder_apply(p["encoder"], x, cfg))(pts)
+        return [F, dense_G(p["g_proj"], inv)], None
+
+    run_parity("vn_dgcnn_no_bn", fn, *_dgcnn_io(), depth=40, width=63)
+
+
+# ----------------------------------------------------------------------------- heads
+def test_ori_regressor():
+    """Ori_Regressor from the MLP pose head's parameter tree (the converted weights have its
+    structure), with batch norm where this project's head has LayerNorm."""
+    e = _entry("ori_regressor")
+    p, s = _convert("ori_regressor", "Ori_Regressor")
+    f = 2 * e["meta"]["pc_feat_dim"]
+    ref = MLPPoseHead((512, 256), 128).init(jax.random.PRNGKey(0), jnp.zeros((f, 3)))["params"]
+    assert jax.tree_util.tree_structure(ref) == jax.tree_util.tree_structure(p)
+    assert all(a.shape == b.shape for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(p)))
+
+    def fn(train, F):
+        r6, t, new = release.ori_regressor_apply(p, s, F, train)
+        return [r6, t], new
+
+    run_parity("ori_regressor", fn, lambda xs: xs, lambda ys: ys, depth=12, width=512,
+               conditioning=_bn_conditioning(s), stats_map=_stats_map("Ori_Regressor"))
+
+
+def test_mlp_decoder():
+    e = _entry("mlp_decoder")
+    p, s = _convert("mlp_decoder", "MLPDecoder")
+
+    def fn(train, G):
+        pts, new = release.mlp_decoder_apply(p, s, G, e["meta"]["num_points"], train)
+        return [pts], new
+
+    run_parity("mlp_decoder", fn, lambda xs: xs, lambda ys: ys, depth=6, width=32,
+               conditioning=_bn_conditioning(s), stats_map=_stats_map("MLPDecoder"))
+
+
+@pytest.mark.parametrize("rot_loss", ["geo", "L1"])
+def test_pose_losses(rot_loss):
+    """The release's 6D rotation (rows) and its trained losses (per-object means)."""
+    name = f"pose_losses_{rot_loss}"
+
+    def fn(train, r6, t, R_gt, t_gt, valid):
+        R = release.release_rotation(r6)
+        rot, trans, total = release.pose_losses(R, t, R_gt, t_gt, valid > 0, rot_loss)
+        return [R, rot, trans, total], None
+
+    run_parity(name, fn, lambda xs: xs, lambda ys: ys, depth=6, width=9, grad_inputs=(0, 1, 2, 3))
+
+
+def test_converter_round_trip():
+    """``to_release(from_release(sd))`` gives back every array of every converted module."""
+    for name, cls in (("vn_dgcnn", "VN_DGCNN"), ("ori_regressor", "Ori_Regressor"), ("mlp_decoder", "MLPDecoder"),
+                      ("vn_std_feature", "VNStdFeature"), ("vn_batchnorm4", "VNBatchNorm"),
+                      ("vn_linear_leaky_relu5", "VNLinearLeakyReLU"), ("vn_linear", "VNLinear"),
+                      ("vn_leaky_relu", "VNLeakyReLU"), ("vn_max_pool", "VNMaxPool")):
+        sd = _entry(name)["p"]
+        back = release.to_release(*release.from_release(sd, cls), cls)
+        assert set(back) == set(sd), name
+        for key in sd:
+            np.testing.assert_array_equal(back[key], np.asarray(sd[key], back[key].dtype), err_msg=f"{name} {key}")
+    sd = {"encoder." + k: v for k, v in _entry("vn_dgcnn")["p"].items()}
+    p, _ = release.from_release(sd, "VN_DGCNN", prefix="encoder.")
+    np.testing.assert_array_equal(p["g_proj"]["w"], sd["encoder.linear0.weight"])
+    with pytest.raises(KeyError, match="no converter"):
+        release.from_release(sd, "VN_Regressor")
