@@ -10,12 +10,14 @@ own scale, the depth of the module (layers of sums) and its widest sum, times th
 conditioning of its batch norms (:func:`_bn_conditioning`); the largest error measured is a
 few float32 roundings of that bound.
 
-Each test fails on a deliberately broken layer (``test_parity_fails_on_a_broken_layer``): a
-leaky-ReLU slope of 0.25 instead of 0.2, a transposed channel map, the leaky ReLU's directions
-from the linear map's output instead of its input, statistics of the batch norm over the
-channels instead of the batch, an unbiased variance in the normalisation, max instead of mean
-over neighbours, the edge feature ``[x_j, x_i]`` instead of ``[x_j - x_i, x_i]``, and the
-project's own 6D convention (columns) instead of the release's (rows).
+The checks fail on a deliberately broken layer (``test_parity_fails_on_a_broken_layer``,
+:data:`BROKEN`): a leaky-ReLU slope of 0.25 instead of 0.2 (error 0.17), its direction map
+transposed (1.9), its epsilon at this project's 1e-6 instead of the release's 1e-9 (1.3e-4,
+against a tolerance of 6e-6), the batch norm with per-part statistics (this project's
+stateless ``vn.norm_apply(..., "instance")``: 0.70) or with batch statistics in eval mode (1.9),
+the edge feature ``[x_j, x_i]`` instead of ``[x_j - x_i, x_i]`` (2.7), the kNN graph without
+the point itself, and the 6D rotation with its vectors as columns (this project's MLP head's
+convention) instead of the release's rows (1.7).
 """
 from __future__ import annotations
 
@@ -36,6 +38,8 @@ from jax_assembly.model.encoder import vn_encoder_apply
 from jax_assembly.model.heads import MLPPoseHead
 from jax_assembly.testing import float32_atol
 
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+"""The parity checks run each function once: compile it fast (half the time), not for speed."""
 FIXTURE = os.path.join(os.path.dirname(__file__), "data", "release_parity.npz")
 
 
@@ -94,16 +98,21 @@ def run_parity(name, fn, to_inputs, to_outputs, depth, width, modes=None, condit
     xs = [jnp.asarray(a) for a in to_inputs(_seq(e["x"]))]
     ws = to_outputs(_seq(e["w"]))
     grad_inputs = tuple(range(len(xs))) if grad_inputs is None else grad_inputs
+    modes = tuple(modes or e["meta"]["modes"])
+
+    def loss(train, *args):
+        outs, stats = fn(train, *args)
+        return sum(jnp.sum(o * w) for o, w in zip(outs, ws)), (outs, stats)
+
+    def all_modes(*args):  # one compilation for every mode
+        return [jax.grad(functools.partial(loss, mode == "train"), argnums=grad_inputs, has_aux=True)(*args)
+                for mode in modes]
+
+    results = jax.jit(all_modes, compiler_options=FAST_COMPILE)(*xs)
     errs = {}
-    for mode in modes or e["meta"]["modes"]:
-        tag, train = ("", True) if mode == "train" else ("e", False)
+    for mode, (grads, (outs, stats)) in zip(modes, results):
+        tag = "" if mode == "train" else "e"
         want_y, want_g = to_outputs(_seq(e["y" + tag])), to_inputs(_seq(e["g" + tag]))
-
-        def loss(*args):
-            outs, stats = fn(train, *args)
-            return sum(jnp.sum(o * w) for o, w in zip(outs, ws)), (outs, stats)
-
-        grads, (outs, stats) = jax.jit(jax.grad(loss, argnums=grad_inputs, has_aux=True))(*xs)
         for i, (o, w) in enumerate(zip(outs, want_y)):
             errs[f"{mode} out{i}"] = compare(o, w, depth, width, conditioning, f"{name} {mode} output {i}")
         for i, g in zip(grad_inputs, grads):
@@ -234,7 +243,7 @@ def test_vn_dgcnn_is_this_projects_encoder(monkeypatch):
     p, _ = _convert("vn_dgcnn_no_bn", "VN_DGCNN")
     feat, k = e["meta"]["feat_dim"], e["meta"]["k"]
     cfg = ModelConfig(encoder="vn", k=k, edge_channels=21, feat_dim=feat, norm="none", head_norm="none")
-    ref = init_params(jax.random.PRNGKey(0), cfg)["gen"]
+    ref = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg))["gen"]   # shapes only
     assert jax.tree_util.tree_structure(ref["encoder"]) == jax.tree_util.tree_structure(p["encoder"])
     assert jax.tree_util.tree_structure(ref["g_proj"]) == jax.tree_util.tree_structure(p["g_proj"])
     for key in ("encoder", "g_proj"):
@@ -256,7 +265,7 @@ def test_ori_regressor():
     e = _entry("ori_regressor")
     p, s = _convert("ori_regressor", "Ori_Regressor")
     f = 2 * e["meta"]["pc_feat_dim"]
-    ref = MLPPoseHead((512, 256), 128).init(jax.random.PRNGKey(0), jnp.zeros((f, 3)))["params"]
+    ref = jax.eval_shape(lambda: MLPPoseHead((512, 256), 128).init(jax.random.PRNGKey(0), jnp.zeros((f, 3))))["params"]
     assert jax.tree_util.tree_structure(ref) == jax.tree_util.tree_structure(p)
     assert all(a.shape == b.shape for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(p)))
 
@@ -309,3 +318,72 @@ def test_converter_round_trip():
     np.testing.assert_array_equal(p["g_proj"]["w"], sd["encoder.linear0.weight"])
     with pytest.raises(KeyError, match="no converter"):
         release.from_release(sd, "VN_Regressor")
+
+
+# ----------------------------------------------------------------------------- the checks can fail
+def _broken_leaky(slope=0.2, transpose=False, eps=release.RELEASE_EPS):
+    p, _ = _convert("vn_leaky_relu", "VNLeakyReLU")
+    p = {"dir": p["dir"].T} if transpose else p
+    return ("vn_leaky_relu", lambda train, x: ([vn.leaky_relu_apply(p, x, negative_slope=slope, eps=eps)], None),
+            lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])], dict(depth=3, width=5))
+
+
+def _broken_bn(per_sample=False, always_train=False):
+    p, s = _convert("vn_batchnorm4", "VNBatchNorm")
+
+    def fn(train, x):
+        if per_sample:   # this project's stateless standardising norm: statistics of each part alone
+            return [jax.vmap(lambda v: vn.norm_apply(p, v, "instance", eps=batch_norm.EPS))(x)], None
+        out, new = batch_norm.vn_apply(p, s, x, train or always_train, norm_eps=release.RELEASE_EPS)
+        return [out], None
+
+    return ("vn_batchnorm4", fn, lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0])],
+            dict(depth=3, width=6, conditioning=_bn_conditioning(s), modes=("train",) if per_sample else ("eval",)))
+
+
+def _broken_edges(no_difference=False, drop_self=False):
+    e = _entry("graph_feature3")
+    k = e["meta"]["k"]
+
+    def fn(train, x):
+        if drop_self:
+            idx = jax.vmap(functools.partial(graph.knn_vectors, k=k + 1))(x)[..., 1:]
+        else:
+            idx = jax.vmap(functools.partial(graph.knn_vectors, k=k))(x)
+        f = jax.vmap(graph.edge_features)(x, idx)
+        if no_difference:
+            f = f.at[..., :3, :].set(jax.vmap(graph.gather_neighbors)(x, idx))
+        return [idx.astype(jnp.float32), f], None
+
+    return ("graph_feature3", fn, lambda xs: [vn_layout(xs[0])],
+            lambda ys: [np.asarray(ys[0], np.float32), vn_layout(ys[1])], dict(depth=1, width=2))
+
+
+def _broken_rotation():
+    from jax_assembly import geometry
+
+    def fn(train, r6, t, R_gt, t_gt, valid):
+        R = geometry.rotation_6d_to_matrix(r6.reshape(r6.shape[:-2] + (6,)))   # columns, not the release's rows
+        rot, trans, total = release.pose_losses(R, t, R_gt, t_gt, valid > 0, "geo")
+        return [R, rot, trans, total], None
+
+    return ("pose_losses_geo", fn, lambda xs: xs, lambda ys: ys, dict(depth=6, width=9, grad_inputs=(0, 1, 2, 3)))
+
+
+BROKEN = {
+    "leaky ReLU slope 0.25": lambda: _broken_leaky(slope=0.25),
+    "leaky ReLU direction map transposed": lambda: _broken_leaky(transpose=True),
+    "leaky ReLU eps 1e-6 (this project's vn.EPS) instead of 1e-9": lambda: _broken_leaky(eps=1e-6),
+    "batch norm with per-part statistics (vn.norm_apply 'instance')": lambda: _broken_bn(per_sample=True),
+    "batch norm in eval mode with batch statistics": lambda: _broken_bn(always_train=True),
+    "edge feature [x_j, x_i] instead of [x_j - x_i, x_i]": lambda: _broken_edges(no_difference=True),
+    "kNN without the point itself": lambda: _broken_edges(drop_self=True),
+    "6D rotation with the vectors as columns": _broken_rotation,
+}
+
+
+@pytest.mark.parametrize("broken", sorted(BROKEN))
+def test_parity_fails_on_a_broken_layer(broken):
+    name, fn, to_inputs, to_outputs, kw = BROKEN[broken]()
+    with pytest.raises(AssertionError):
+        run_parity(name, fn, to_inputs, to_outputs, **kw)
