@@ -102,7 +102,7 @@ def linear_apply(params, x_xCx3, vec_axis=-1):
 
 
 # ----------------------------------------------------------------------------- leaky relu
-def _leaky(x, d, negative_slope, vec_axis, eps):
+def _leaky(x, d, negative_slope, vec_axis, eps=None):
     dot = jnp.sum(x * d, axis=vec_axis, keepdims=True)
     d_sq = jnp.sum(d * d, axis=vec_axis, keepdims=True)
     return x - (1.0 - negative_slope) * jnp.minimum(dot, 0.0) / (d_sq + _eps(eps)) * d
