@@ -85,13 +85,15 @@ def vn_apply(params, stats, x_xCx3, train, mask=None, momentum=MOMENTUM, eps=EPS
              axis_name=None):
     """VN batch norm of ``x [..., C, 3]`` (``[..., 3, C]`` with ``vec_axis=-2``) -> ``(out, new_stats)``.
 
-    The vector norms ``n = sqrt(|x_c|^2 + norm_eps^2)`` (``|x_c| + norm_eps`` to float32
-    precision, with a finite gradient at zero) go through :func:`apply`, and every vector is
+    The vector norms ``n = |x_c| + norm_eps`` (the release's 1e-9 by default; the gradient of
+    ``|x|`` at a zero vector is taken as 0) go through :func:`apply`, and every vector is
     rescaled to its normalised norm: ``x * apply(n) / n``. ``mask`` covers leading axes of
     ``x`` (e.g. ``[B]`` or ``[B, N]``).
     """
     if vec_axis not in (-1, -2):
         raise ValueError(f"vec_axis must be -1 ([..., C, 3]) or -2 ([..., 3, C]), got {vec_axis}")
-    n = jnp.sqrt(jnp.sum(x_xCx3 * x_xCx3, axis=vec_axis) + norm_eps * norm_eps)     # [..., C]
+    sq = jnp.sum(x_xCx3 * x_xCx3, axis=vec_axis)                                     # [..., C]
+    pos = sq > 0
+    n = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0) + norm_eps             # |x_c| + eps, gradient 0 at 0
     n_new, new_stats = apply(params, stats, n, train, mask, momentum, eps, axis_name)
     return x_xCx3 * jnp.expand_dims(n_new / n, vec_axis), new_stats

@@ -69,18 +69,29 @@ def vn_layout(x):
     return np.transpose(x, (0,) + tuple(range(3, x.ndim)) + (1, 2))
 
 
-def _bn_conditioning(stats, batch_var=None):
-    """How much a batch norm can amplify a rounding of its input: ``max gamma / sqrt(var + eps)``
-    bounded through the variances it divides by (running, and batch when given)."""
-    v = [np.min(np.asarray(s)) for s in jax.tree_util.tree_leaves(stats) if np.ndim(s) and s is not None]
-    return 1.0 / np.sqrt(min(v) + batch_norm.EPS) if v else 1.0
+def _bn_conditioning(stats, params=None):
+    """How much batch norms can amplify a rounding of their input: ``1 / sqrt(var + eps)`` at the
+    smallest running variance; with ``params``, the product over the chain of layers of
+    ``max |gamma| / sqrt(min var + eps)`` (at least 1 each), for a whole network's gradient."""
+    flat = jax.tree_util.tree_flatten_with_path(stats)[0]
+    v = [float(np.min(a)) for path, a in flat if getattr(path[-1], "key", None) == "var"]
+    if params is None:
+        return 1.0 / np.sqrt(min(v) + batch_norm.EPS) if v else 1.0
+    g = [float(np.max(np.abs(a))) for path, a in jax.tree_util.tree_flatten_with_path(params)[0]
+         if getattr(path[-1], "key", None) in ("gamma", "scale")]
+    return float(np.prod([max(1.0, max(g) / np.sqrt(x + batch_norm.EPS)) for x in v]))
 
 
-def compare(got, want, depth, width, conditioning=1.0, what=""):
-    """``got`` against the release's ``want``, within the float32 bound of the module's sums."""
+FLOAT64_EPS = float(np.finfo(np.float64).eps)
+
+
+def compare(got, want, depth, width, conditioning=1.0, what="", float64=False):
+    """``got`` against the release's ``want``, within the float32 (or float64) bound of the module's sums."""
     got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
     assert got.shape == want.shape, f"{what}: shape {got.shape} != release {want.shape}"
     atol = float32_atol(np.max(np.abs(want)) + 1e-30, depth=depth, width=width, conditioning=conditioning)
+    if float64:
+        atol *= FLOAT64_EPS / np.finfo(np.float32).eps
     err = float(np.max(np.abs(got - want)))
     assert err <= atol, f"{what}: max error {err:.3g} > atol {atol:.3g} (scale {np.max(np.abs(want)):.3g})"
     return err
@@ -105,6 +116,8 @@ def run_parity(name, fn, to_inputs, to_outputs, depth, width, modes=None, condit
         return sum(jnp.sum(o * w) for o, w in zip(outs, ws)), (outs, stats)
 
     def all_modes(*args):  # one compilation for every mode
+        if not grad_inputs:
+            return [((), loss(mode == "train", *args)[1]) for mode in modes]
         return [jax.grad(functools.partial(loss, mode == "train"), argnums=grad_inputs, has_aux=True)(*args)
                 for mode in modes]
 
@@ -125,6 +138,37 @@ def run_parity(name, fn, to_inputs, to_outputs, depth, width, modes=None, condit
             for key, got in flat.items():
                 compare(got, e["s"][stats_map[key]], depth, width, conditioning, f"{name} running {key}")
     return errs
+
+
+def run_parity64(name, fn, params, to_inputs, to_outputs, depth, width, conditioning=1.0):
+    """:func:`run_parity` in float64 on both sides: ``fn(train, params, *inputs)`` with the
+    parameters cast to float64, against the release's float64 run of the same weights and
+    inputs (``y64``/``g64``). Used where float32 input gradients meet leaky-ReLU kinks."""
+    e = _entry(name)
+    with jax.enable_x64(True):
+        p64 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), params)
+        xs = [jnp.asarray(a, jnp.float64) for a in to_inputs(_seq(e["x"]))]
+        ws = [jnp.asarray(w, jnp.float64) for w in to_outputs(_seq(e["w"]))]
+        modes = tuple(e["meta"]["modes"])
+
+        def loss(train, *args):
+            outs, _ = fn(train, p64, *args)
+            return sum(jnp.sum(o * w) for o, w in zip(outs, ws)), outs
+
+        def all_modes(*args):
+            return [jax.grad(functools.partial(loss, mode == "train"), argnums=tuple(range(len(xs))),
+                             has_aux=True)(*args) for mode in modes]
+
+        results = jax.jit(all_modes, compiler_options=FAST_COMPILE)(*xs)
+        for mode, (grads, outs) in zip(modes, results):
+            tag = ("" if mode == "train" else "e") + "64"
+            want_y, want_g = to_outputs(_seq(e["y" + tag])), to_inputs(_seq(e["g" + tag]))
+            assert all(np.asarray(o).dtype == np.float64 for o in outs)
+            for i, (o, w) in enumerate(zip(outs, want_y)):
+                compare(o, w, depth, width, conditioning, f"{name} float64 {mode} output {i}", float64=True)
+            for i, g in enumerate(grads):
+                compare(g, want_g[i], depth + 1, width, conditioning, f"{name} float64 {mode} input gradient {i}",
+                        float64=True)
 
 
 def _stats_map(cls, prefix=""):
@@ -207,12 +251,13 @@ def test_knn_edge_features(c):
 def test_vn_std_feature():
     p, s = _convert("vn_std_feature", "VNStdFeature")
 
-    def fn(train, x):
-        inv, frame, new = release.std_feature_apply(p, s, x, train)
+    def fn(train, pr, x):
+        inv, frame, new = release.std_feature_apply(pr[0], pr[1], x, train)
         return [inv, jnp.swapaxes(frame, -1, -2)], new
 
-    run_parity("vn_std_feature", fn, lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0]), ys[1]],
-               depth=14, width=16, conditioning=_bn_conditioning(s), stats_map=_stats_map("VNStdFeature"))
+    io = (lambda xs: [vn_layout(xs[0])], lambda ys: [vn_layout(ys[0]), ys[1]])
+    kw = dict(depth=14, width=16, conditioning=_bn_conditioning(s))
+    run_parity("vn_std_feature", lambda train, x: fn(train, (p, s), x), *io, stats_map=_stats_map("VNStdFeature"), **kw)
 
 
 def _dgcnn_io():
@@ -226,12 +271,15 @@ def test_vn_dgcnn():
     p, s = _convert("vn_dgcnn", "VN_DGCNN")
     k = _entry("vn_dgcnn")["meta"]["k"]
 
-    def fn(train, pts):
-        F, G, _, new = release.vn_dgcnn_apply(p, s, pts, k, train)
+    def fn(train, pr, pts):
+        F, G, _, new = release.vn_dgcnn_apply(pr[0], pr[1], pts, k, train)
         return [F, G], new
 
-    run_parity("vn_dgcnn", fn, *_dgcnn_io(), depth=40, width=63, conditioning=_bn_conditioning(s),
-               stats_map=_stats_map("VN_DGCNN"))
+    kw = dict(depth=40, width=63, conditioning=_bn_conditioning(s))
+    # float32: outputs and running statistics; the input gradient in float64 (module docstring)
+    run_parity("vn_dgcnn", lambda train, pts: fn(train, (p, s), pts), *_dgcnn_io(), grad_inputs=(),
+               stats_map=_stats_map("VN_DGCNN"), **kw)
+    run_parity64("vn_dgcnn", fn, (p, s), *_dgcnn_io(), **dict(kw, conditioning=_bn_conditioning(s, p)))
 
 
 def test_vn_dgcnn_is_this_projects_encoder(monkeypatch):
@@ -251,11 +299,12 @@ def test_vn_dgcnn_is_this_projects_encoder(monkeypatch):
             [b.shape for b in jax.tree_util.tree_leaves(p[key])], key
     monkeypatch.setattr(vn, "EPS", release.RELEASE_EPS)
 
-    def fn(train, pts):
-        F, inv = jax.vmap(lambda x: vn_encoder_apply(p["encoder"], x, cfg))(pts)
-        return [F, dense_G(p["g_proj"], inv)], None
+    def fn(train, pr, pts):
+        F, inv = jax.vmap(lambda x: vn_encoder_apply(pr["encoder"], x, cfg))(pts)
+        return [F, dense_G(pr["g_proj"], inv)], None
 
-    run_parity("vn_dgcnn_no_bn", fn, *_dgcnn_io(), depth=40, width=63)
+    run_parity("vn_dgcnn_no_bn", lambda train, pts: fn(train, p, pts), *_dgcnn_io(), depth=40, width=63, grad_inputs=())
+    run_parity64("vn_dgcnn_no_bn", fn, p, *_dgcnn_io(), depth=40, width=63)
 
 
 # ----------------------------------------------------------------------------- heads

@@ -21,7 +21,8 @@ For every module the fixture holds, under ``<module>.<kind>.<name>``:
 * ``x``: the inputs; ``w``: one fixed random tensor per output;
 * ``ye`` / ``ge``: outputs and input gradients of ``sum_o sum(out_o * w_o)`` in eval mode;
 * ``y`` / ``g``: the same in train mode (batch statistics), run after eval mode;
-* ``s``: the batch-norm running statistics after the train-mode pass.
+* ``s``: the batch-norm running statistics after the train-mode pass;
+* ``ye64``, ``ge64``, ``y64``, ``g64`` (the encoder): the same run in float64.
 
 ``meta`` is a JSON string: per module the constructor arguments, which release module it is,
 and the modes recorded. ``tests/test_release_parity.py`` reads it.
@@ -29,6 +30,7 @@ and the modes recorded. ``tests/test_release_parity.py`` reads it.
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib
 import importlib.util
 import json
@@ -123,14 +125,32 @@ class Fixture:
                     v = (torch.rand(t.shape, generator=self.gen) * 2 - 1) / np.sqrt(fan_in)
                 t.copy_(v.half().float())
 
-    def record(self, name, module, inputs, fn=None, modes=("eval", "train"), **meta):
-        """Run ``fn(*inputs)`` (default ``module(*inputs)``) and store everything under ``name``."""
+    def record(self, name, module, inputs, fn=None, modes=("eval", "train"), float64=False, **meta):
+        """Run ``fn(*inputs)`` (default ``module(*inputs)``) and store everything under ``name``.
+
+        With ``float64``, the same module, weights and inputs are run again in float64 (outputs
+        and gradients stored as ``y64``, ``g64``, ``ye64``, ``ge64``): a deep network's float32
+        input gradient has isolated entries at leaky-ReLU kinks (a dot product within rounding
+        of zero), which a float64 comparison does not have."""
+        initial = copy.deepcopy(module.state_dict())
+        self._run(name, module, inputs, fn, modes, "", meta)
+        if float64:
+            module.load_state_dict(initial)
+            module.double()
+            self._run(name, module, [x.double() if x.is_floating_point() else x for x in inputs], fn, modes, "64",
+                      meta, record=False)
+            module.float()
+
+    def _run(self, name, module, inputs, fn, modes, suffix, meta, record=True):
         fn = fn or module
-        for k, v in module.state_dict().items():
-            self._put(f"{name}.p.{k}", v, half=not k.endswith("num_batches_tracked"))
-        for i, x in enumerate(inputs):
-            self._put(f"{name}.x.{i}", x)
-        weights = None
+        if record:
+            for k, v in module.state_dict().items():
+                self._put(f"{name}.p.{k}", v, half=not k.endswith("num_batches_tracked"))
+            for i, x in enumerate(inputs):
+                self._put(f"{name}.x.{i}", x)
+            weights = None
+        else:
+            weights = [torch.from_numpy(self.arrays[f"{name}.w.{i}"]).double() for i in range(meta["_n"])]
         for mode in modes:
             module.train(mode == "train")
             xs = [x.clone().requires_grad_(x.is_floating_point()) for x in inputs]
@@ -143,7 +163,7 @@ class Fixture:
             loss = sum((o * w).sum() for o, w in zip(out, weights))
             diff = [x for x in xs if x.requires_grad]
             grads = torch.autograd.grad(loss, diff, allow_unused=True) if diff else []
-            tag = "" if mode == "train" else "e"
+            tag = ("" if mode == "train" else "e") + suffix
             for i, o in enumerate(out):
                 self._put(f"{name}.y{tag}.{i}", o)
             gi = iter(grads)
@@ -151,12 +171,14 @@ class Fixture:
                 if x.requires_grad:
                     g = next(gi)
                     self._put(f"{name}.g{tag}.{i}", torch.zeros_like(x) if g is None else g)
-            if mode == "train":
+            if mode == "train" and record:
                 for k, v in module.state_dict().items():
                     if k.rsplit(".", 1)[-1] in ("running_mean", "running_var"):
                         self._put(f"{name}.s.{k}", v)
         module.eval()
-        self.meta[name] = dict(meta, modes=list(modes), n_outputs=len(weights))
+        meta["_n"] = len(weights)
+        self.meta[name] = dict({k: v for k, v in meta.items() if k != "_n"}, modes=list(modes),
+                               n_outputs=len(weights), float64=suffix == "64" or self.meta.get(name, {}).get("float64", False))
 
     def _put(self, key, t, half=False):
         a = t.detach().cpu().numpy().copy()   # a state-dict tensor changes in place in train mode
@@ -164,7 +186,7 @@ class Fixture:
             h = a.astype(np.float16)
             assert np.array_equal(h.astype(a.dtype), a), key
             a = h
-        elif a.dtype == np.float64:
+        elif a.dtype == np.float64 and not key.split(".")[1].endswith("64"):
             a = a.astype(np.float32)
         self.arrays[key] = a
 
@@ -239,10 +261,10 @@ def build(rel):
     feat = 8
     m = md.VN_DGCNN(feat); m.n_knn = K; fix.randomise(m)
     pts = _points(fix, B, N)
-    fix.record("vn_dgcnn", m, [pts], cls="VN_DGCNN", feat_dim=feat, k=K)
+    fix.record("vn_dgcnn", m, [pts], cls="VN_DGCNN", feat_dim=feat, k=K, float64=True)
     m = _no_bn(md.VN_DGCNN(feat)); m.n_knn = K; fix.randomise(m)
     fix.record("vn_dgcnn_no_bn", m, [pts], modes=("eval",), cls="VN_DGCNN, every nn.BatchNorm replaced by nn.Identity",
-               feat_dim=feat, k=K)
+               feat_dim=feat, k=K, float64=True)
 
     # --- the pose regressor (the release's default 'original') and the decoder
     m = md.Ori_Regressor(feat); fix.randomise(m)
