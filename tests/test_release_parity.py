@@ -7,8 +7,12 @@ scalar loss ``sum_o sum(out_o * w_o)`` with respect to every input), in eval mod
 averages) and, for modules with batch norm, in train mode (batch statistics, and the updated
 running averages). Tolerances are :func:`jax_assembly.testing.float32_atol` of the reference's
 own scale, the depth of the module (layers of sums) and its widest sum, times the
-conditioning of its batch norms (:func:`_bn_conditioning`); the largest error measured is a
-few float32 roundings of that bound.
+conditioning of its batch norms (:func:`_bn_conditioning`); the largest error measured is 15 %
+of its bound (docs/research/release-parity.md lists them). The whole encoder is also compared
+in float64 on both sides (the fixture runs the release in float64 too), and its input gradient
+only there: in float32, isolated entries of that gradient sit at leaky-ReLU kinks (a dot
+product within rounding of zero takes the other branch; measured: 2 of 288 entries at 3e-3
+relative, the rest at 1e-5), while in float64 the gradients agree to 4e-12 relative.
 
 The checks fail on a deliberately broken layer (``test_parity_fails_on_a_broken_layer``,
 :data:`BROKEN`): a leaky-ReLU slope of 0.25 instead of 0.2 (error 0.17), its direction map
@@ -243,8 +247,9 @@ def test_knn_edge_features(c):
     def fn(train, x):
         return [idx.astype(jnp.float32), jax.vmap(graph.edge_features)(x, idx)], None
 
+    # a point's gradient sums its 2 k edge entries as centre and those where it is a neighbour
     run_parity(name, fn, lambda xs: [vn_layout(xs[0])], lambda ys: [np.asarray(ys[0], np.float32), vn_layout(ys[1])],
-               depth=1, width=2)
+               depth=1, width=2 * k)
 
 
 # ----------------------------------------------------------------------------- invariant layer, encoder
