@@ -18,8 +18,8 @@ from .presets import default_config  # noqa: F401
 
 __version__ = "0.1.0"
 
-_SUBMODULES = ("batch", "data", "geometry", "graph", "losses", "metrics", "model", "ops", "plots", "presets", "render",
-               "testing", "train", "vn", "pretrained")
+_SUBMODULES = ("batch", "batch_norm", "data", "geometry", "graph", "losses", "metrics", "model", "ops", "plots", "presets",
+               "release", "render", "testing", "train", "vn", "pretrained")
 _TOOLS = ("bench", "cli")  # command-line tools: importable, not part of the public API
 _FUNCTIONS = {
     "assemble": "model", "init_params": "model", "forward": "model",
@@ -30,8 +30,8 @@ __all__ = ["Config", "DataConfig", "LossConfig", "ModelConfig", "TrainConfig", "
            *_FUNCTIONS, *_SUBMODULES]
 
 if TYPE_CHECKING:  # what the lazy loader below provides, spelled out for type checkers and IDEs
-    from . import (batch, data, geometry, graph, losses, metrics, model, ops, plots, presets,  # noqa: F401
-                   pretrained, render, testing, train, vn)
+    from . import (batch, batch_norm, data, geometry, graph, losses, metrics, model, ops, plots,  # noqa: F401
+                   presets, pretrained, release, render, testing, train, vn)
     from ._jit import compiler_options  # noqa: F401
     from .model import assemble, forward, init_params  # noqa: F401
     from .train.checkpoint import load_checkpoint  # noqa: F401

@@ -175,7 +175,7 @@ def run_parity64(name, fn, params, to_inputs, to_outputs, depth, width, conditio
                         float64=True)
 
 
-def _stats_map(cls, prefix=""):
+def _stats_map(cls):
     """Release running-stat name of every stats leaf (``a.b.mean``) of ``cls``'s tree."""
     return {".".join(path): name for name, kind, path, _ in release.MODULES[cls] if kind == "s"}
 
