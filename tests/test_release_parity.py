@@ -11,8 +11,9 @@ conditioning of its batch norms (:func:`_bn_conditioning`); the largest error me
 of its bound (docs/research/release-parity.md lists them). The whole encoder is also compared
 in float64 on both sides (the fixture runs the release in float64 too), and its input gradient
 only there: in float32, isolated entries of that gradient sit at leaky-ReLU kinks (a dot
-product within rounding of zero takes the other branch; measured: 2 of 288 entries at 3e-3
-relative, the rest at 1e-5), while in float64 the gradients agree to 4e-12 relative.
+product within rounding of zero takes the other branch; measured: 2 or 3 of 288 entries above
+a tenth of the float32 bound, the largest 3.5e-3 of the gradient's scale, the median 3e-6),
+while in float64 they agree to 0.4 % of the float64 bound (2.7e-10 absolute).
 
 The checks fail on a deliberately broken layer (``test_parity_fails_on_a_broken_layer``,
 :data:`BROKEN`): a leaky-ReLU slope of 0.25 instead of 0.2 (error 0.17), its direction map
