@@ -17,76 +17,74 @@ from typing import Any, Tuple
 
 __all__ = [
     "ModelConfig", "DataConfig", "LossConfig", "TrainConfig", "Config",
-    "override", "to_dict", "from_dict", "load_config_file", "to_json",
+    "override", "to_dict", "from_dict", "load_config_file", "to_json", "MODEL_SECTIONS", "migrate_config",
+    "REMOVED", "REMOVED_SETTINGS", "REMOVED_AT",
 ]
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Network architecture (paper sections 4.1-4.4)."""
+    """Network architecture (paper sections 4.1-4.4), one section per stage of the pipeline.
 
+    The keys stay flat (``--set model.refine_iters=10``); :data:`MODEL_SECTIONS` names the
+    fields of each stage, in this order: ``encoder`` (one centred part -> ``F_i``, ``inv_i``),
+    ``pose_head`` (``F`` -> ``H_i`` -> ``R_i``, ``t_i``), ``contact_head`` (per-point contact
+    logits), ``solve`` (inference: the geometric solve on the contact points), ``object``
+    (inference: a pose for the assembled object) and ``training`` (the modules only the
+    training losses read). See :func:`jax_assembly.model.forward` for their composition.
+    """
+
+    # -- encoder (jax_assembly.model.encoder): one centred part -> F_i (equivariant), inv_i (invariant)
     encoder: str = "vn"              # "vn" (VN-DGCNN) | "fa" (frame-averaged point network) | "dgcnn" (baseline)
     k: int = 20                      # neighbours per point, self included
-    edge_channels: int = 21          # vector channels of the edge convolutions (64 // 3)
+    edge_channels: int = 21          # VN encoder: vector channels of the edge convolutions (64 // 3)
     feat_dim: int = 512              # channels of the last point-wise layer; F has 2 * feat_dim
     norm: str = "instance_rms"       # VN norm of per-point layers (see jax_assembly.vn.norm_apply)
-    head_norm: str = "layer_rms"     # VN norm of per-part layers (std-feature head, VN pose head)
     norm_eps: float = 1e-5           # VN encoder: epsilon of its norm layers
-    pool: str = "mean"               # VN encoder pooling over points: "mean" | "attention" (invariant weights)
-    features: str = "duplicate"      # VN encoder: F = [m, m] (release) | "covariance": [m, m C]
-    edge_cross: bool = False         # VN encoder: first edge layer also sees x_j x x_i
     dgcnn_channels: int = 64         # baseline: scalar channels of the edge convolutions
     frame: str = "pca"               # fa encoder: "pca" (equivariant frame averaging) | "none" (raw coordinates)
     fa_channels: int = 64            # fa encoder: channels of its two edge convolutions
     fa_width: int = 256              # fa encoder: channels of its point-wise layer (pooled by max and mean)
-    fa_mlp: Tuple[int, ...] = ()     # fa encoder: hidden widths of a per-branch MLP on the pooled feature before
-                                     # its read-outs (per part, not per point: cheap capacity); () = linear read-outs
-    fa_branches: str = "average"     # fa encoder: "average" the four sign-flip branches (frame averaging) |
-                                     # "hypotheses": pose each branch, keep the best-scored (loss.branch trains
-                                     # the score); a part its flips map onto itself still gets a pose
-    refine_iters: int = 0            # needs contact_head: at inference, this many rounds of soft-match ICP between the
-                                     # parts' predicted contact points (jax_assembly.model.refine); 0 = off
-    refine_fraction: float = 0.15    # refinement: the fraction of a part's points (top contact logits) it aligns
-    refine_consensus: bool = False   # refinement: then move the refined assembly by the rigid motion that best maps
-                                     # it onto the network's (every part votes for the absolute pose)
-    refine_starts: int = 0           # refinement: >1 searches, the ICP run from this many turns of the moving parts
-                                     # (the network's pose first) and the best-meeting result kept
-    refine_greedy: bool = False      # refinement search: register every pair of parts by their contact points and grow
-                                     # the assembly from the anchor along the best-meeting pairs, instead of searching
-                                     # every part where the network put it; needs refine_starts > 1
-    refine_prior: float = 0.1        # refinement search: penalty per radian of turn from the network's relative
-                                     # rotations (0: the contact points alone decide)
-    refine_overlap: float = 0.0      # greedy assembly: penalty for a pair whose registration lays the moving part's
-                                     # outer surface (low contact logits) onto the other part (0 = off)
-    object_pose: bool = False        # at inference, a second stage poses the union of the parts as the first placed
-                                     # them (a model trained with data.whole_object, joined by
-                                     # jax_assembly.train.attach_object_pose): the assembly's orientation comes
-                                     # from the whole object, not its largest part
-    part_context: int = 0            # fa encoder: >0 lets the parts see each other: invariant attention across the
-                                     # parts of an object (this many channels) scales and shifts every part's
-                                     # pooled branch features (jax_assembly.model.context); 0 = parts posed alone
-    part_context_heads: int = 4      # attention heads of model.part_context
-    contact_head: bool = False       # fa encoder: per-point logits of "touches another part" (invariant), trained
-                                     # by loss.contact on labels read off the ground-truth assembly
-    contact_mlp: int = 0             # contact head: 0 = a linear map of each point's feature; >0 = an MLP of this
-                                     # width on the point's feature next to the part's pooled feature
-    pair_match: int = 0              # contact MLP head: >0 adds per-point invariant descriptors of this width, and
-                                     # pair logits "point n of part i meets part j" from how well n's descriptor
-                                     # matches j's contact points' (trained by loss.pair_contact); the greedy
-                                     # assembly then registers every pair by its own points
-    contact_pool: bool = False       # fa encoder (needs contact_head): each branch also pools the point features
-                                     # and frame coordinates weighted by softmax(contact logits), so the pose
-                                     # reads where the fracture surface lies
     encoder_chunk: int = 0           # >0: encode parts this many at a time, rematerialised (less memory)
+
+    # -- pose head (jax_assembly.model.heads, .correlation): F -> H_i -> R_i, t_i
     corr: bool = True                # part correlation H_i (False: the "w/o Corr" ablation)
     corr_residual: bool = False      # H_i = F_i + correlation (keeps the part's own features)
     rot_head: str = "mlp"            # "mlp" (paper, not equivariant) | "vn" (Gram-Schmidt) | "vn_svd" (SVD)
     head_trans: str = "invariant"    # VN heads' translation: "invariant" (MLP) | "vector" (t = -R u, u equivariant) | "canonical" (MLP on R h)
-    trans_context: int = 0           # VN heads with head_trans="vector": >0 predicts this many vectors u_k, weighted
-                                     # by an MLP on the part's invariants and the other parts' mean (inter-part sizes)
+    head_norm: str = "layer_rms"     # VN norm of per-part layers (VN pose head; the VN encoder's std-feature head)
     regressor_widths: Tuple[int, ...] = (512, 256)
     head_hidden: int = 128
     vn_head_channels: Tuple[int, ...] = (256, 64)
+
+    # -- contact head (fa encoder's point features): per-point logits of "touches another part"
+    contact_head: bool = False       # invariant logits, trained by loss.contact on labels read off the ground truth
+    contact_mlp: int = 0             # 0 = a linear map of each point's feature; >0 = an MLP of this width on the
+                                     # point's feature next to the part's pooled feature
+
+    # -- geometric solve (jax_assembly.model.refine; inference only, needs contact_head): the network's
+    #    poses finished on the parts' predicted contact points
+    refine_iters: int = 0            # rounds of soft-match ICP between the parts' contact points; 0 = off
+    refine_fraction: float = 0.15    # the fraction of a part's points (top contact logits) it aligns
+    refine_consensus: bool = False   # then move the refined assembly by the rigid motion that best maps it onto
+                                     # the network's (every part votes for the absolute pose)
+    refine_starts: int = 0           # >1 searches, the ICP run from this many turns of the moving parts (the
+                                     # network's pose first) and the best-meeting result kept
+    refine_greedy: bool = False      # the search registers every pair of parts by their contact points and grows
+                                     # the assembly from the anchor along the best-meeting pairs, instead of
+                                     # searching every part where the network put it; needs refine_starts > 1
+    refine_prior: float = 0.1        # the search's penalty per radian of turn from the network's relative
+                                     # rotations (0: the contact points alone decide)
+    refine_overlap: float = 0.0      # greedy assembly: penalty for a pair whose registration lays the moving part's
+                                     # outer surface (low contact logits) onto the other part (0 = off)
+
+    # -- object stage (jax_assembly.model.object_pose; inference only)
+    object_pose: bool = False        # a second network poses the union of the parts as the first stages placed
+                                     # them (a model trained with data.whole_object, joined by
+                                     # jax_assembly.train.attach_object_pose): the assembly's orientation comes
+                                     # from the whole object, not its largest part
+
+    # -- training: modules only the training losses read
     recon: bool = True               # canonical reconstruction decoder from G_i
     recon_points: int = 512
     recon_widths: Tuple[int, ...] = (512, 512)
@@ -100,6 +98,21 @@ class ModelConfig:
     def f(self) -> int:
         """Vector channels of F_i and H_i."""
         return 2 * self.feat_dim
+
+
+MODEL_SECTIONS = {
+    "encoder": ("encoder", "k", "edge_channels", "feat_dim", "norm", "norm_eps", "dgcnn_channels", "frame",
+                "fa_channels", "fa_width", "encoder_chunk"),
+    "pose_head": ("corr", "corr_residual", "rot_head", "head_trans", "head_norm", "regressor_widths", "head_hidden",
+                  "vn_head_channels"),
+    "contact_head": ("contact_head", "contact_mlp"),
+    "solve": ("refine_iters", "refine_fraction", "refine_consensus", "refine_starts", "refine_greedy", "refine_prior",
+              "refine_overlap"),
+    "object": ("object_pose",),
+    "training": ("recon", "recon_points", "recon_widths", "te", "te_frame", "adv", "disc_widths", "disc_points"),
+}
+"""The :class:`ModelConfig` fields of each stage of the pipeline, in declaration order (every field in
+exactly one section; ``tests/test_config.py``)."""
 
 
 @dataclass(frozen=True)
@@ -152,11 +165,7 @@ class LossConfig:
     recon: float = 1.0               # canonical reconstruction chamfer
     embed: float = 0.1               # translation embedding
     adv: float = 0.05                # generator adversarial term L_G; 0 also stops training the discriminator
-    branch: float = 0.5              # model.fa_branches="hypotheses": cross-entropy of the branch scores
-                                     # towards the branch whose pose is closest to the ground truth
     contact: float = 0.0             # model.contact_head: class-balanced cross-entropy of the contact logits
-    pair_contact: float = 0.0        # model.pair_match: cross-entropy, on every part's true contact points, of
-                                     # which other part they meet (the softmax over partners of the pair head)
     contact_radius: float = 0.04     # a point is a contact point within this distance of another part's points
                                      # (objects have unit size; 512 points per part are ~0.04 apart)
     azimuth_free: Tuple[str, ...] = ()  # categories whose pose losses take the best rotation of the whole
@@ -239,8 +248,63 @@ def _build(cls, d):
 
 
 def from_dict(d: dict) -> Config:
-    """Inverse of :func:`to_dict` (unknown keys are ignored, missing ones take defaults)."""
-    return _build(Config, d)
+    """Inverse of :func:`to_dict`, for the stored configs of every version (:func:`migrate_config`
+    first; unknown keys are ignored, missing ones take defaults)."""
+    return _build(Config, migrate_config(d))
+
+
+# ----------------------------------------------------------------------------- stored configs of earlier versions
+REMOVED_AT = "c93e1e6"
+"""The last commit with the options of :data:`REMOVED` (``git checkout c93e1e6`` runs a config that
+sets one; docs/research gives each lead's figures and where it stopped)."""
+
+REMOVED = {
+    "model.pool": "mean",                 # VN encoder pooling: "attention" (probe.md)
+    "model.features": "duplicate",        # VN encoder: "covariance" second half of F (probe.md)
+    "model.edge_cross": False,            # VN encoder: x_j x x_i edge channel (probe.md)
+    "model.fa_mlp": (),                   # fa encoder: per-branch MLP before the read-outs (mating.md)
+    "model.fa_branches": "average",       # fa encoder: "hypotheses", one pose per branch (symmetry.md)
+    "model.part_context": 0,              # cross-part attention in the fa encoder (together.md)
+    "model.pair_match": 0,                # pair head: which part a contact point meets (together.md)
+    "model.contact_pool": False,          # contact-weighted pooling of the fa branches (together.md)
+    "model.trans_context": 0,             # VN head: inter-part translation context (ablations.md)
+}
+"""Options removed with the leads that stopped, each with the value at which it was off (its default)."""
+
+REMOVED_SETTINGS = ("model.part_context_heads", "loss.branch", "loss.pair_contact")
+"""Removed settings that acted only through an option of :data:`REMOVED` (its heads, its loss weight):
+inert whenever that option was off, so dropped at any value."""
+
+
+def _plain(value):
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _removed_error(items) -> str:
+    return (f"{', '.join(items)}: removed (its lead stopped, docs/research says why); the last commit "
+            f"with {'it' if len(items) == 1 else 'them'} is {REMOVED_AT} (git checkout {REMOVED_AT})")
+
+
+def migrate_config(d: dict) -> dict:
+    """A stored config (the nested dict of :func:`to_dict`) of any earlier version, in the current
+    layout: every option of :data:`REMOVED` at the value where it was off is dropped, and so is every
+    setting of :data:`REMOVED_SETTINGS`; an option of :data:`REMOVED` that was on raises a
+    ``ValueError`` that names it and the commit where it lived. The sections and the other keys
+    (flat within their section, as they always were) pass unchanged; ``d`` is not modified."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    on = []
+    for key, off in REMOVED.items():
+        section, name = key.split(".")
+        stored = out.get(section, {})
+        if isinstance(stored, dict) and name in stored and _plain(stored[name]) != off:
+            on.append(f"{key}={stored[name]!r}")
+    if on:
+        raise ValueError(f"this config sets {_removed_error(on)}")
+    for key in (*REMOVED, *REMOVED_SETTINGS):
+        section, name = key.split(".")
+        if isinstance(out.get(section), dict):
+            out[section].pop(name, None)
+    return out
 
 
 # ----------------------------------------------------------------------------- overrides
@@ -284,6 +348,8 @@ def override(config: Config, assignments) -> Config:
         key, text = item.split("=", 1)
         key = key.strip()
         valid = _valid_keys(config)
+        if key in REMOVED or key in REMOVED_SETTINGS:
+            raise KeyError(f"--set {_removed_error([key])}")
         if key not in valid:
             raise KeyError(f"unknown config key {key!r}; valid keys: {', '.join(valid)}")
         if "." in key:

@@ -15,7 +15,7 @@ from . import geometry as g
 
 __all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
            "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth",
-           "best_hypothesis", "branch_loss", "contact_labels", "pair_contact_labels", "contact_loss", "pair_contact_loss",
+           "contact_labels", "pair_contact_labels", "contact_loss",
            "SYMMETRY_TURNS", "SHARED_RADIUS", "shared_points", "turn_ratios", "self_symmetric", "best_symmetry"]
 
 
@@ -136,39 +136,6 @@ def best_azimuth(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, free_B):
     return Rz[:, None] @ R_BxPx3x3, jnp.einsum("bij,bpj->bpi", Rz, t_BxPx3)
 
 
-def best_hypothesis(R_BxPxDx3x3, t_BxPxDx3, R_gt, t_gt, mask_BxP, free_B=None, w_rot=1.0, w_trans=0.0,
-                    w_trans_dist=1.0):
-    """Per part, the hypothesis (of ``D``) closest to the ground truth, and its index.
-
-    Returns ``(R [B, P, 3, 3], t [B, P, 3], winner [B, P])``. The cost of hypothesis ``d`` is
-    ``w_rot GD + w_trans |t - t_gt|^2 + w_trans_dist |t - t_gt|``, after
-    :func:`best_azimuth` has turned the object's ``d``-th hypotheses (all parts together)
-    for the objects in ``free_B``; the choice carries no gradient (winner takes all), the
-    returned poses do.
-    """
-    B, P, D = R_BxPxDx3x3.shape[:3]
-    if free_B is not None:
-        fold = lambda x: jnp.moveaxis(x, 2, 0).reshape((D * B, P) + x.shape[3:])
-        tile = lambda x: jnp.broadcast_to(x, (D,) + x.shape).reshape((D * B,) + x.shape[1:])
-        Rf, tf = best_azimuth(fold(R_BxPxDx3x3), fold(t_BxPxDx3), tile(R_gt), tile(t_gt), tile(mask_BxP),
-                              tile(free_B))
-        R_BxPxDx3x3 = jnp.moveaxis(Rf.reshape((D, B, P, 3, 3)), 0, 2)
-        t_BxPxDx3 = jnp.moveaxis(tf.reshape((D, B, P, 3)), 0, 2)
-    d2 = jnp.sum((t_BxPxDx3 - t_gt[:, :, None]) ** 2, axis=-1)
-    cost = (w_rot * g.geodesic_distance(R_BxPxDx3x3, R_gt[:, :, None]) + w_trans * d2
-            + w_trans_dist * jnp.sqrt(d2 + 1e-12))
-    winner = jnp.argmin(jax.lax.stop_gradient(cost), axis=-1)                # B x P
-    R = jnp.take_along_axis(R_BxPxDx3x3, winner[:, :, None, None, None], axis=2)[:, :, 0]
-    t = jnp.take_along_axis(t_BxPxDx3, winner[:, :, None, None], axis=2)[:, :, 0]
-    return R, t, winner
-
-
-def branch_loss(logits_BxPxD, winner_BxP, mask_BxP):
-    """Cross-entropy of the branch scores towards the winning hypothesis, over the valid parts."""
-    logp = jax.nn.log_softmax(logits_BxPxD, axis=-1)
-    return g.masked_mean(-jnp.take_along_axis(logp, winner_BxP[..., None], axis=-1)[..., 0], mask_BxP)
-
-
 def _turns():
     c = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], np.float64)        # a quarter turn about z
     flip = np.diag([1.0, -1.0, -1.0])                                    # a half turn about x
@@ -254,17 +221,3 @@ def best_symmetry(R_BxPx3x3, t_BxPx3, R_gt, t_gt, whole_BxMx3, valid_BxM, mask_B
     score_GxBxP = jnp.where(ok_GxB[:, :, None], jnp.einsum("gab,xpab->gxp", G, M), -jnp.inf)
     gT = jnp.swapaxes(G[jnp.argmax(score_GxBxP, axis=0)], -1, -2)       # B x (P or 1) x 3 x 3
     return gT @ R_BxPx3x3, (gT @ t_BxPx3[..., None])[..., 0]
-
-
-def pair_contact_loss(log_p_BxPxPxN, pair_labels_BxPxPxN, mask_BxP):
-    """Cross-entropy of which part every fracture point meets (``model.pair_match``): for every
-    point of a valid part that meets another part in the ground truth, ``-sum_j y_j log p_j`` with
-    ``y`` the parts it meets, normalised to sum 1 (``log_p`` over the partners j, axis 2); the mean
-    over those points. The contact loss teaches where the fracture surface is, this one which
-    neighbour each of its points faces."""
-    y = pair_labels_BxPxPxN.astype(log_p_BxPxPxN.dtype)
-    y = y * (mask_BxP.astype(bool)[:, None, :, None] & mask_BxP.astype(bool)[:, :, None, None])
-    n = jnp.sum(y, axis=2, keepdims=True)                                                     # B x P x 1 x N
-    per_point = -jnp.sum(y / jnp.maximum(n, 1.0) * log_p_BxPxPxN, axis=2)                    # B x P x N
-    has = n[:, :, 0] > 0
-    return jnp.sum(jnp.where(has, per_point, 0.0)) / jnp.maximum(jnp.sum(has), 1)

@@ -50,7 +50,7 @@ def main(checkpoint="mating", split="test", out=None):
     @jax.jit
     @jax.vmap
     def ratio(pts):
-        F_d, _, s = fa_encoder_branches(enc, pts - pts.mean(0), cfg)
+        F_d, _, s, _ = fa_encoder_branches(enc, pts - pts.mean(0), cfg)
         pi = jax.nn.softmax(s)
         F = jnp.einsum("d,dfi->fi", pi, F_d)
         return jnp.linalg.norm(F) / jnp.einsum("d,d->", pi, jnp.linalg.norm(F_d, axis=(1, 2))), jnp.max(pi)

@@ -14,9 +14,10 @@ VN="--set model.encoder=vn --set model.rot_head=vn_svd --set model.head_trans=ve
 run recipe
 run vn_svd $VN
 run vn_gram_schmidt --set model.encoder=vn --set model.rot_head=vn --set model.head_trans=vector
-run vn_svd_attention_pool $VN --set model.pool=attention
-run vn_svd_covariance $VN --set model.features=covariance
-run vn_svd_cross $VN --set model.edge_cross=True
+# these three options lived until commit c93e1e6 (git checkout c93e1e6 to rerun them):
+#   run vn_svd_attention_pool $VN --set model.pool=attention
+#   run vn_svd_covariance $VN --set model.features=covariance
+#   run vn_svd_cross $VN --set model.edge_cross=True
 run vn_svd_eps0 $VN --set model.norm_eps=0
 run vn_svd_k32 $VN --set model.k=32
 run recipe_k32 --set model.k=32

@@ -37,7 +37,7 @@ run plus_te    configs/mating.py --set model.te=True
 run plus_adv   configs/mating.py --set model.adv=True
 run plus_te_input configs/mating.py --set model.te=True --set model.te_frame=input
 run plus_corr_res configs/mating.py --set model.corr=True --set model.corr_residual=True
-run trans_ctx  configs/mating.py --set model.trans_context=4
+# lived until commit c93e1e6 (git checkout c93e1e6 to rerun it): run trans_ctx configs/mating.py --set model.trans_context=4
 run sym_part_rel configs/mating.py --set loss.symmetric=part
-run fa_hypotheses configs/mating.py --set model.fa_branches=hypotheses
+# lived until commit c93e1e6: run fa_hypotheses configs/mating.py --set model.fa_branches=hypotheses
 echo "== queue done $(date -u +%FT%TZ)"

@@ -1,10 +1,13 @@
+import dataclasses
+import json
 import os
 
 import jax
 import pytest
 
 from jax_assembly import presets
-from jax_assembly.config import (Config, from_dict, load_config_file, override, to_dict)
+from jax_assembly.config import (MODEL_SECTIONS, REMOVED, REMOVED_AT, Config, ModelConfig, from_dict, load_config_file,
+                                 migrate_config, override, to_dict)
 from jax_assembly.presets import default_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -30,6 +33,56 @@ def test_override_types_and_errors():
         override(c, ["model.k=abc"])
     with pytest.raises(ValueError, match="key=value"):
         override(c, ["model.k"])
+
+
+def test_model_settings_are_sectioned_by_stage():
+    """Every model field is in exactly one stage's section, the sections in declaration order."""
+    fields = [f.name for f in dataclasses.fields(ModelConfig)]
+    assert [name for section in MODEL_SECTIONS.values() for name in section] == fields
+    assert list(MODEL_SECTIONS) == ["encoder", "pose_head", "contact_head", "solve", "object", "training"]
+
+
+def _old_stored_config(**model):
+    """A config as a checkpoint of commit c93e1e6 stored it: the removed options at their defaults
+    (and ``model`` changes), the loss weights of their heads."""
+    d = to_dict(presets.get("mating_contact"))
+    d["model"].update({k.split(".")[1]: list(v) if isinstance(v, tuple) else v for k, v in REMOVED.items()})
+    d["model"].update({"part_context_heads": 4, **model})
+    d["loss"].update(branch=0.5, pair_contact=0.0)
+    return json.loads(json.dumps(d))
+
+
+def test_migrate_config_drops_the_removed_options_where_they_were_off():
+    old = _old_stored_config()
+    new = migrate_config(old)
+    assert new == to_dict(presets.get("mating_contact"))
+    assert "part_context" in old["model"]                                  # the input is left as it was
+    assert from_dict(old) == presets.get("mating_contact")
+    # a setting that acted only through a removed option is dropped at any value
+    assert from_dict(_old_stored_config(part_context_heads=2)) == presets.get("mating_contact")
+
+
+@pytest.mark.parametrize("change", [dict(part_context=64), dict(fa_branches="hypotheses"), dict(fa_mlp=[256, 256]),
+                                    dict(pool="attention"), dict(trans_context=4)])
+def test_migrate_config_refuses_a_removed_option_that_was_on(change):
+    key = next(iter(change))
+    with pytest.raises(ValueError, match=f"model.{key}=.*{REMOVED_AT}"):
+        from_dict(_old_stored_config(**change))
+    with pytest.raises(KeyError, match=f"model.{key}.*{REMOVED_AT}"):
+        override(default_config(), [f"model.{key}=1"])
+
+
+def test_shipped_configs_migrate_to_their_stored_values():
+    """The shipped checkpoints' stored configs (written before the options were removed): every
+    removed option they hold was off, and every other stored setting loads at its stored value."""
+    from jax_assembly.pretrained import available, pretrained_path
+    for name in available():
+        with open(os.path.join(pretrained_path(name), "config", "metadata")) as f:
+            stored = json.load(f)
+        migrated, loaded = migrate_config(stored), to_dict(from_dict(stored))
+        for section in ("model", "loss"):
+            assert not {f"{section}.{k}" for k in migrated[section]} & set(REMOVED), name
+            assert migrated[section] == {k: loaded[section][k] for k in migrated[section]}, (name, section)
 
 
 def test_config_files_load_and_match_presets():

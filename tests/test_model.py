@@ -1,6 +1,5 @@
 """Model-level properties: correlation equivariance, assembly invariances, padding, API."""
 import dataclasses
-import functools
 
 import chex
 import jax
@@ -108,10 +107,6 @@ def test_residual_correlation_keeps_the_part_and_its_symmetries():
     # without the correlation there is nothing to add: an error, not a silent no-op
     with pytest.raises(ValueError, match="corr_residual"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(cfg, corr=False))
-
-
-def _assembled(out, pts):
-    return g.apply_pose(out["rot"][..., None, :, :], out["trans"][..., None, :], pts[..., None, :, :])[..., 0, :, :]
 
 
 def _assembled_pts(out, pts):
@@ -453,102 +448,9 @@ def test_gradients_are_finite_with_padded_parts(encoder):
     _close(out2["rot"], out["rot"], what="padded slots filled with 7")
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_fa_mlp_keeps_the_equivariance_and_adds_its_layers(seed):
-    """``model.fa_mlp``: a per-branch MLP on the pooled feature before the read-outs. The
-    rotated part's pose follows a uniformly random rotation, the other parts' poses do not
-    move, and the MLP is in the parameters (counted by hand) and changes the output."""
-    base = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
-                               head_trans="vector", recon=False, adv=False, te=False)
-    cfg = dataclasses.replace(base, fa_mlp=(24, 12))
-    params = ja.init_params(jax.random.PRNGKey(seed), cfg)
-    g = 2 * 16 + 1
-    mlp = params["gen"]["encoder"]["mlp"]
-    assert ja.model.count_params(mlp) == (g * 24 + 24 + 2 * 24) + (24 * 12 + 12 + 2 * 12)
-    assert params["gen"]["encoder"]["to_F"]["w"].shape == (12, 3 * cfg.f)
-    fwd = jax.jit(lambda p: forward(params, p, jnp.ones((2, 3), bool), cfg))
-    pts = _parts(40 + seed)
-    out = fwd(pts)
-    Q = _rot(70 + seed)
-    out_q = fwd(move_part(pts, 1, 2, Q))
-    assert _rel(out_q["rot"][1, 2], out["rot"][1, 2] @ Q.T) <= 1e-3
-    assert _rel(out_q["rot"][1, :2], out["rot"][1, :2]) <= 1e-4 and _rel(out_q["rot"][0], out["rot"][0]) <= 1e-4
-    assert _rel(_assembled_pts(out_q, move_part(pts, 1, 2, Q)), _assembled_pts(out, pts)) <= 1e-3
-    # the MLP is used: zeroing its last layer's LayerNorm scale and shift changes the poses
-    zeroed = jax.tree_util.tree_map(lambda x: x, params)
-    zeroed["gen"]["encoder"]["mlp"][-1]["ln"] = {"gamma": jnp.zeros(12), "beta": jnp.zeros(12)}
-    out_z = forward(zeroed, pts, jnp.ones((2, 3), bool), cfg)
-    assert _rel(out_z["rot"], out["rot"]) > 1e-2
-
-
-@functools.lru_cache(maxsize=None)
-def _context_setup():
-    """The recipe's head with ``trans_context=4`` at tiny widths, its context MLP given random
-    (non-zero) output weights so that the context actually moves the translation."""
-    cfg = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
-                              head_trans="vector", trans_context=4, recon=False, adv=False, te=False)
-    params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    mlp = params["gen"]["head"]["trans_weights"]
-    last = max(k for k in mlp if k.startswith("Dense"))
-    assert not np.any(np.asarray(mlp[last]["kernel"]))  # starts at the uniform weights 1 / K
-    mlp[last] = {k: 0.5 * jax.random.normal(jax.random.PRNGKey(7 + i), v.shape)
-                 for i, (k, v) in enumerate(mlp[last].items())}
-    return cfg, params, jax.jit(lambda pts, m: forward(params, pts, m, cfg))
-
-
-def _assembled(out, pts):
-    return jnp.einsum("bpij,bpnj->bpni", out["rot"], pts) + out["trans"][:, :, None, :]
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_translation_context_keeps_the_assembly_invariant(seed):
-    """Every part moved by its own uniformly random rotation and shift: the assembled points
-    are unchanged (the context weights are invariant, the vectors equivariant)."""
-    cfg, params, fwd = _context_setup()
-    pts = _parts(20 + seed)
-    mask = jnp.array([[True, True, True], [True, True, False]])
-    out = fwd(pts, mask)
-    moved = pts
-    for b in range(2):
-        for p in range(3):
-            moved = move_part(moved, b, p, _rot(10 * seed + 3 * b + p),
-                                 shift=0.3 * jax.random.normal(jax.random.PRNGKey(100 * seed + 3 * b + p), (3,)))
-    out_m = fwd(moved, mask)
-    m = np.asarray(mask)
-    assert _rel(_assembled(out_m, moved)[m], _assembled(out, pts)[m]) <= 1e-3
-
-
-def test_translation_context_reads_the_other_parts():
-    """With the context, a part's translation depends on the other parts' sizes (not on their
-    order, nor on what fills a padded slot); without it, it does not."""
-    cfg, params, fwd = _context_setup()
-    pts = _parts(30)
-    mask = jnp.array([[True, True, True], [True, True, False]])
-    out = fwd(pts, mask)
-    bigger = grow_part(pts, 2, 2.0)
-    out_b = fwd(bigger, mask)
-    assert _rel(out_b["trans"][0, 0], out["trans"][0, 0]) > 1e-2          # part 2 of object 0 is real
-    assert _rel(out_b["rot"][0, 0], out["rot"][0, 0]) <= 1e-5              # rotations do not read the context
-    _close(out_b["trans"][1, :2], out["trans"][1, :2], what="a padded slot's content")
-    swapped = fwd(pts[:, jnp.array([0, 2, 1])], jnp.ones((2, 3), bool))
-    full = fwd(pts, jnp.ones((2, 3), bool))
-    _close(swapped["trans"][:, 0], full["trans"][:, 0], what="order of the other parts")
-    plain = dataclasses.replace(cfg, trans_context=0)
-    pp = ja.init_params(jax.random.PRNGKey(0), plain)
-    f0 = jax.jit(lambda x: forward(pp, x, mask, plain))
-    _close(f0(bigger)["trans"][0, 0], f0(pts)["trans"][0, 0], what="no context")
-
-
-@pytest.mark.parametrize("change", [dict(head_trans="invariant"), dict(rot_head="mlp"), dict(trans_context=-1)])
-def test_translation_context_refuses_heads_it_cannot_weight(change):
-    cfg = dataclasses.replace(TINY, **{**dict(rot_head="vn_svd", head_trans="vector", trans_context=4), **change})
-    with pytest.raises(ValueError, match="trans_context"):
-        ja.init_params(jax.random.PRNGKey(0), cfg)
-
-
-# ----------------------------------------------------------------------------- branch hypotheses
-HYP = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
-                          head_trans="vector", recon=False, adv=False, te=False, fa_branches="hypotheses")
+# ----------------------------------------------------------------------------- frame averaging
+FA = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
+                         head_trans="vector", recon=False, adv=False, te=False)
 
 
 def _d2_symmetric_part(seed, n=16):
@@ -562,92 +464,35 @@ def _d2_symmetric_part(seed, n=16):
 
 def test_frame_averaging_cancels_on_a_part_its_sign_flips_map_onto_itself():
     """The averaged encoder's ``F`` of an exactly D2-symmetric part is zero (its four branches
-    agree and the flips sum to zero), so no pose can be read from it; the hypotheses are four
-    proper rotations, a half turn apart pairwise, each of which poses the part equally well."""
+    agree and the flips sum to zero), so no pose can be read from it. (Posing each branch as a
+    hypothesis instead, ``model.fa_branches="hypotheses"``, lived until commit c93e1e6:
+    docs/research/symmetry.md.)"""
     pts = _d2_symmetric_part(3)
-    avg = dataclasses.replace(HYP, fa_branches="average")
-    params = ja.init_params(jax.random.PRNGKey(0), avg)
-    F, _ = E.fa_encoder_apply(params["gen"]["encoder"], pts, avg)
-    F_d, _, _ = E.fa_encoder_branches(params["gen"]["encoder"], pts, avg)
+    params = ja.init_params(jax.random.PRNGKey(0), FA)
+    F, _ = E.fa_encoder_apply(params["gen"]["encoder"], pts, FA)
+    F_d = E.fa_encoder_branches(params["gen"]["encoder"], pts, FA)[0]
     assert float(jnp.linalg.norm(F)) <= 1e-4 * float(jnp.linalg.norm(F_d[0]))
-    out = forward(ja.init_params(jax.random.PRNGKey(0), HYP), pts[None, None], jnp.ones((1, 1), bool), HYP)
-    R_d = out["rot_hyp"][0, 0]                                                  # 4 x 3 x 3
-    np.testing.assert_allclose(np.asarray(R_d @ jnp.swapaxes(R_d, -1, -2)), np.broadcast_to(np.eye(3), (4, 3, 3)),
-                               atol=1e-4)
-    np.testing.assert_allclose(np.asarray(jnp.linalg.det(R_d)), 1.0, atol=1e-4)
-    gd = g.geodesic_distance(R_d[:, None], R_d[None, :])
-    np.testing.assert_allclose(np.asarray(gd)[~np.eye(4, dtype=bool)], np.pi, atol=2e-2)
-    # each hypothesis maps the (symmetric) part onto the same set of points
-    posed = jnp.einsum("dij,nj->dni", R_d, pts)
-    for d in range(1, 4):
-        assert float(g.chamfer_distance(posed[d], posed[0])) <= 1e-6
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_hypotheses_are_equivariant_and_permute_with_their_scores(seed):
-    """Every part turned by its own uniformly random rotation (and moved): each part's set of
-    hypotheses turns with it (as a set, with its scores), and the selected pose keeps the
-    assembled points where they were."""
-    params = ja.init_params(jax.random.PRNGKey(seed), HYP)
-    fwd = jax.jit(lambda p, m: forward(params, p, m, HYP))
-    pts = _parts(40 + seed)
-    mask = jnp.array([[True, True, True], [True, True, False]])
-    out = fwd(pts, mask)
-    moved, Qs = pts, {}
-    for b in range(2):
-        for p in range(3):
-            Qs[b, p] = _rot(70 + 10 * seed + 3 * b + p)
-            moved = move_part(moved, b, p, Qs[b, p], shift=0.2 * jax.random.normal(jax.random.PRNGKey(b * 3 + p), (3,)))
-    out_m = fwd(moved, mask)
-    m = np.asarray(mask)
-    assert _rel(_assembled(out_m, moved)[m], _assembled(out, pts)[m]) <= 1e-3
-    for (b, p), Q in Qs.items():
-        if not m[b, p]:
-            continue
-        logits, logits_m = np.asarray(out["branch_logits"][b, p]), np.asarray(out_m["branch_logits"][b, p])
-        perm = [int(np.argmin(np.abs(logits_m - v))) for v in logits]               # branch d -> its image
-        assert sorted(perm) == [0, 1, 2, 3]
-        np.testing.assert_allclose(logits_m[perm], logits, atol=1e-4)
-        for d, e in enumerate(perm):
-            assert _rel(out_m["rot_hyp"][b, p, e], out["rot_hyp"][b, p, d] @ Q.T) <= 1e-3
-        best = int(np.argmax(logits))
-        np.testing.assert_allclose(np.asarray(out["rot"][b, p]), np.asarray(out["rot_hyp"][b, p, best]), atol=1e-6)
+def test_a_part_is_posed_from_its_own_shape_alone():
+    """No stage before the geometric solve reads the other parts (the frame-averaged recipe, no
+    correlation): part 0 does not move when part 2 grows."""
+    params = ja.init_params(jax.random.PRNGKey(0), FA)
+    fwd = jax.jit(lambda pts: forward(params, pts, jnp.ones((2, 3), bool), FA))
+    pts = _parts(3)
+    out, out_b = fwd(pts), fwd(grow_part(pts, 2, 1.8))
+    _close(out_b["rot"][:, :2], out["rot"][:, :2], what="the other parts' rotations")
 
 
-def test_hypotheses_mode_refuses_what_it_does_not_combine_with():
-    for change, word in ((dict(corr=True), "corr"), (dict(encoder="vn"), "encoder"), (dict(te=True), "te"),
-                         (dict(trans_context=2), "trans_context")):
-        with pytest.raises(ValueError, match=word):
-            ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(HYP, **change))
-    with pytest.raises(ValueError, match="fa_branches"):
-        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(HYP, fa_branches="vote"))
-
-
-def test_hypotheses_train_step_has_finite_gradients_and_a_branch_term():
-    from jax_assembly.train import objective
-    cfg = ja.Config(model=HYP, loss=ja.LossConfig(recon=0.0, embed=0.0, adv=0.0, trans_dist=1.0))
-    params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    pts = _parts(13, B=2, P=3)
-    mask = jnp.array([[True, True, False], [True, True, True]])
-    pts = jnp.where(mask[..., None, None], pts, 0.0)
-    batch = {"points": pts, "mask": mask, "rot": g.random_rotation(jax.random.PRNGKey(5), (2, 3)),
-             "trans": 0.1 * jax.random.normal(jax.random.PRNGKey(6), (2, 3, 3)), "azimuth_free": jnp.array([True, False])}
-    (total, (terms, _)), grads = jax.jit(jax.value_and_grad(
-        lambda p: objective.generator_loss(p, batch, jax.random.PRNGKey(1), cfg), has_aux=True))(params)
-    assert set(terms) == {"rot", "trans", "trans_dist", "point", "branch"}
-    assert 0.0 < float(terms["branch"]) and np.isfinite(float(total))
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(grads))
-    assert float(jnp.abs(grads["gen"]["encoder"]["score"]["w"]).max()) > 0   # the scores are trained
-
-
-@pytest.mark.parametrize("cfg", [dataclasses.replace(HYP, fa_branches="average"), HYP], ids=["average", "hypotheses"])
+@pytest.mark.parametrize("cfg", [FA, dataclasses.replace(FA, contact_head=True)], ids=["fa", "contact"])
 def test_chunked_encoding_gives_the_same_poses(cfg):
     """``model.encoder_chunk`` (parts encoded a few at a time, rematerialised) changes memory,
-    not results: 6 parts in chunks of 4 (one padded chunk) pose as in one call."""
+    not results: 6 parts in chunks of 4 (one padded chunk) pose as in one call (and give the
+    same contact logits)."""
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     pts = _parts(31)
     mask = jnp.array([[True, True, True], [True, True, False]])
     out = forward(params, pts, mask, cfg)
     out_c = forward(params, pts, mask, dataclasses.replace(cfg, encoder_chunk=4))
-    for k in ("rot", "trans") + (("rot_hyp", "branch_logits") if cfg.fa_branches == "hypotheses" else ()):
+    for k in ("rot", "trans") + (("contact_logits",) if cfg.contact_head else ()):
         _close(out_c[k], out[k], what=k)

@@ -190,13 +190,13 @@ CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, cor
 
 
 @pytest.mark.parametrize("starts,greedy,extra", [
-    (0, False, {}), (6, False, {}), (6, True, {}), (6, True, dict(contact_mlp=8, pair_match=4, refine_overlap=1.0))],
-    ids=["icp", "search", "greedy", "greedy-pairs-overlap"])
+    (0, False, {}), (6, False, {}), (6, True, {}), (6, True, dict(contact_mlp=8, refine_overlap=1.0))],
+    ids=["icp", "search", "greedy", "greedy-mlp-overlap"])
 def test_refined_assembly_keeps_the_contract(starts, greedy, extra):
     """Every part moved by its own uniformly random rotation and shift: the refined assembly is
     unchanged; the parts' order does not matter; training sees the network's own poses. Without
-    the search over starts, with it, with the greedy assembly, and with the greedy assembly on the
-    pair head's sets (``model.pair_match``) with its overlap penalty."""
+    the search over starts, with it, with the greedy assembly, and with the greedy assembly of an
+    MLP contact head with its overlap penalty."""
     cfg = dataclasses.replace(CFG, refine_starts=starts, refine_greedy=greedy, **extra)
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
     fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))
@@ -218,6 +218,44 @@ def test_refined_assembly_keeps_the_contract(starts, greedy, extra):
     chex.assert_trees_all_close(posed(out_p, pts[:, perm]), posed(out, pts)[:, perm], atol=2e-3, rtol=0)
     raw = forward(params, pts, mask, cfg, refine=False)
     chex.assert_trees_all_close(raw["rot"], out["rot_net"], atol=1e-5, rtol=0)
+
+
+def test_greedy_assembly_on_per_neighbour_sets_keeps_the_contract():
+    """``pair_logits`` (every part's set for every partner, as the true ``losses.pair_contact_labels``
+    give them): every input part moved by its own uniformly random rotation and shift, with poses
+    that absorb the motion, leaves the greedy assembly where it was."""
+    b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
+    pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
+    Rp, tp = _perturbed(b, 40.0, seed=3)
+    key = jax.random.PRNGKey(3)
+    logits = jax.random.normal(key, mask.shape + (40,))
+    pair = jax.random.normal(jax.random.fold_in(key, 1), mask.shape + (3, 40))
+    run = jax.jit(lambda x, R, t: refine_poses(x, mask, R, t, logits, iters=4, fraction=0.5, starts=6, greedy=True,
+                                               overlap=1.0, pair_logits_BxPxPxN=pair))
+    posed = lambda R, t, x: jnp.einsum("bpij,bpnj->bpni", R, x) + t[:, :, None]
+    R1, t1 = run(pts, Rp, tp)
+    assert float(jnp.max(jnp.abs(posed(R1, t1, pts) - posed(Rp, tp, pts)))) > 1e-3   # the assembly moved parts
+    moved, Rm, tm = pts, Rp, tp
+    for i in range(2):
+        for p in range(3):
+            Q = g.random_rotation(jax.random.PRNGKey(10 * i + p))
+            s = 0.3 * jax.random.normal(jax.random.PRNGKey(50 + 3 * i + p), (3,))
+            moved = moved.at[i, p].set(pts[i, p] @ Q.T + s)                    # x' = Q x + s
+            Rm = Rm.at[i, p].set(Rp[i, p] @ Q.T)                                # R' x' + t' = R x + t
+            tm = tm.at[i, p].set(tp[i, p] - Rp[i, p] @ Q.T @ s)
+    R2, t2 = run(moved, Rm, tm)
+    chex.assert_trees_all_close(posed(R2, t2, moved), posed(R1, t1, pts), atol=2e-3, rtol=0)
+
+
+def test_the_solve_section_is_what_refine_poses_takes():
+    """``model.refine_*`` (the geometric solve's section) are ``refine_poses``'s keyword-only
+    settings, name for name (``refine_iters`` -> ``iters``), as ``forward`` passes them."""
+    import inspect
+    from jax_assembly.model import solve_settings
+    params = inspect.signature(refine_poses).parameters
+    settings = {n for n, p in params.items() if p.kind is p.KEYWORD_ONLY} - {"pair_logits_BxPxPxN"}
+    assert set(solve_settings(CFG)) == settings
+    assert solve_settings(CFG)["iters"] == CFG.refine_iters and solve_settings(CFG)["consensus"] is True
 
 
 def test_refinement_needs_the_contact_head():

@@ -141,13 +141,22 @@ def _docs():
             *sorted((ROOT / "jax_assembly" / "pretrained").glob("*/README.md"))]
 
 
+REMOVED_SCRIPTS = {"scripts/hypothesis_selection.py": "c93e1e6", "scripts/pair_eval.py": "c93e1e6"}
+"""Scripts of options that were removed, with the last commit that has them: a doc may quote one
+when it names that commit."""
+
+
 def test_docs_name_only_committed_files():
     """Every relative link of the README and docs/, and every docs/results/... or scripts/...
-    path they quote, exists (a moved results file cannot leave a figure without its source)."""
+    path they quote, exists (a moved results file cannot leave a figure without its source), or
+    is a removed script quoted by a doc that names the commit where it lived."""
     import re
     missing = []
     for doc in _docs():
         text = doc.read_text()
+        for path, commit in REMOVED_SCRIPTS.items():
+            if path in text and commit not in text:
+                missing.append(f"{doc.relative_to(ROOT)}: {path} without the commit {commit} that has it")
         for target in re.findall(r"\]\(([^)\s]+)\)", text):
             if not target.startswith(("http", "#", "mailto:")):
                 if not (doc.parent / target.split("#")[0]).exists():
@@ -155,6 +164,8 @@ def test_docs_name_only_committed_files():
         for m in re.finditer(r"(docs/results/[\w./-]+|scripts/[\w.]+\.(?:py|sh))", text):
             path = m.group(1).rstrip(".,")
             if text[m.end():m.end() + 1] in ("{", "*"):  # a pattern such as reference_{mating,fracture}.json
+                continue
+            if path in REMOVED_SCRIPTS:
                 continue
             if not path.endswith("/") and "NAME" not in path and "MODE" not in path and not (ROOT / path).exists():
                 missing.append(f"{doc.relative_to(ROOT)}: {path}")

@@ -1,5 +1,6 @@
-"""The SE(3)-equivariant assembly network (encoder, correlation, heads, decoder, discriminator)."""
-from .core import (assemble, count_params, decode, discriminate, encode_parts, encode_whole,  # noqa: F401
-                   forward, init_params, model_config, object_pose, object_stage_config,
-                   translation_context)
+"""The SE(3)-equivariant assembly network: one pipeline of stages (encoder with its contact head,
+pose head, geometric solve, object stage; see :mod:`jax_assembly.model.core`)."""
+from .core import (assemble, centre_parts, count_params, decode, discriminate, encode, encode_parts,  # noqa: F401
+                   encode_whole, forward, init_params, model_config, object_pose, object_stage_config, pose, solve,
+                   solve_settings)
 from .correlation import correlate, dense_G  # noqa: F401

@@ -1,4 +1,16 @@
-"""The assembly network end to end, and the public ``init_params`` / ``assemble``."""
+"""The assembly network end to end, and the public ``init_params`` / ``assemble``.
+
+One pipeline of stages, each a function that reads its own section of the model config
+(:data:`jax_assembly.config.MODEL_SECTIONS`); :func:`forward` is their composition::
+
+    encode       encoder (+ contact head)   parts -> F_i, inv_i (, contact logits)   .encoder
+    pose         pose head                  F -> H_i -> R_i, t_i (the network's)     .correlation, .heads
+    solve        geometric solve            R, t finished on the contact points      .refine (inference)
+    object_pose  object stage               the assembly moved as one                (inference)
+
+The paper's architecture and the CPU recipe are two encoder / pose-head choices of the same
+pipeline (``model.encoder``, ``model.rot_head``, ``model.corr``, ...).
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -9,18 +21,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._jit import jit
-from ..config import Config, ModelConfig
-from .context import context_apply, context_init, film_apply, film_init
-from .correlation import correlate, g_proj_init, mean_of_other_parts
-from .encoder import encoder_apply, encoder_init, fa_combine, fa_encoder_branches, fa_pool, fa_readout
-from .heads import Decoder, Discriminator, pair_match_logits, pose_head_apply, pose_head_init
+from ..config import MODEL_SECTIONS, Config, ModelConfig
+from .correlation import correlate, g_proj_init
+from .encoder import encode_part, encoder_apply, encoder_init
+from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
 from .refine import refine_poses
 
-__all__ = ["model_config", "object_stage_config", "init_params", "forward", "translation_context", "assemble", "decode", "encode_whole",
-           "discriminate", "count_params", "validate_inputs"]
+__all__ = ["model_config", "object_stage_config", "init_params", "forward", "centre_parts", "encode", "pose", "solve",
+           "solve_settings", "object_pose", "assemble", "decode", "encode_whole", "discriminate", "count_params",
+           "validate_inputs"]
 
 _TE_FRAMES = ("input", "assembled")
-FA_BRANCHES = ("average", "hypotheses")
 
 
 def model_config(config) -> ModelConfig:
@@ -32,60 +43,31 @@ def model_config(config) -> ModelConfig:
     raise TypeError(f"expected jax_assembly Config or ModelConfig, got {type(config).__name__}")
 
 
-_STAGE_ONLY = ("contact_head", "contact_mlp", "contact_pool", "pair_match", "refine_iters", "refine_fraction", "refine_consensus",
-               "refine_starts", "refine_greedy", "refine_prior", "refine_overlap",
-               "object_pose")
+_FIRST_STAGE_ONLY = MODEL_SECTIONS["contact_head"] + MODEL_SECTIONS["solve"] + MODEL_SECTIONS["object"]
 
 
 def object_stage_config(config) -> ModelConfig:
     """The model of the object-pose stage of ``model.object_pose``: the same architecture with
-    the first stage's own options (contact head, refinement, the object stage itself) at their
-    defaults. Training it: the same model config with ``data.whole_object``."""
+    the first stage's own sections (contact head, geometric solve, the object stage itself) at
+    their defaults. Training it: the same model config with ``data.whole_object``."""
     cfg = model_config(config)
     defaults = ModelConfig()
-    return dataclasses.replace(cfg, **{k: getattr(defaults, k) for k in _STAGE_ONLY})
+    return dataclasses.replace(cfg, **{k: getattr(defaults, k) for k in _FIRST_STAGE_ONLY})
 
 
-def init_params(key, config):
-    """Parameter pytree ``{"gen": {...}, "disc": {...}}``.
-
-    ``gen`` holds everything the generator optimiser trains (encoder, ``G``
-    projection when ``corr`` is on, pose heads, decoder); ``disc`` the discriminator (empty when
-    ``model.adv`` is off). There is no normalisation state (see :mod:`jax_assembly.vn`).
-    """
-    cfg = model_config(config)
-    if cfg.te_frame not in _TE_FRAMES:
-        raise ValueError(f"unknown te_frame {cfg.te_frame!r}; expected one of {_TE_FRAMES}")
-    if cfg.trans_context and (cfg.rot_head not in ("vn", "vn_svd") or cfg.head_trans != "vector"):
-        raise ValueError(f"model.trans_context={cfg.trans_context} weights the equivariant translation vectors of a "
-                         f"VN head: it needs rot_head='vn' or 'vn_svd' and head_trans='vector' (got rot_head="
-                         f"{cfg.rot_head!r}, head_trans={cfg.head_trans!r})")
-    if cfg.trans_context < 0:
-        raise ValueError(f"model.trans_context must be >= 0, got {cfg.trans_context}")
-    if cfg.fa_branches not in FA_BRANCHES:
-        raise ValueError(f"unknown model.fa_branches {cfg.fa_branches!r}; expected one of {FA_BRANCHES}")
-    if cfg.fa_branches == "hypotheses":
-        clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"), ("frame != 'pca'", cfg.frame != "pca"),
-                                       ("corr", cfg.corr), ("te", cfg.te), ("trans_context", cfg.trans_context)) if on]
-        if clash:
-            raise ValueError("model.fa_branches='hypotheses' poses each branch of the frame-averaged encoder "
-                             "(encoder='fa', frame='pca') on its own; it does not combine with " + ", ".join(clash))
+def _check_sections(cfg):
+    """Refuse settings that do not combine, section by section."""
+    # pose head
     if cfg.corr_residual and not cfg.corr:
         raise ValueError("model.corr_residual=True adds the part correlation to F_i, but model.corr is False "
                          "(no correlation to add): set model.corr=True as well")
-    if cfg.contact_head and (cfg.encoder != "fa" or cfg.fa_branches != "average"):
+    # contact head
+    if cfg.contact_head and cfg.encoder != "fa":
         raise ValueError("model.contact_head reads the point features of the frame-averaged encoder: it needs "
-                         f"encoder='fa' and fa_branches='average' (got {cfg.encoder!r}, {cfg.fa_branches!r})")
+                         f"encoder='fa' (got {cfg.encoder!r})")
     if cfg.contact_mlp and not cfg.contact_head:
         raise ValueError("model.contact_mlp is the width of the contact head's MLP: set model.contact_head=True")
-    if cfg.pair_match and not cfg.contact_mlp:
-        raise ValueError("model.pair_match reads the hidden features of the contact MLP: set model.contact_head=True "
-                         f"and model.contact_mlp > 0 (got pair_match={cfg.pair_match}, contact_mlp={cfg.contact_mlp})")
-    if cfg.pair_match < 0:
-        raise ValueError(f"model.pair_match must be >= 0; got {cfg.pair_match}")
-    if cfg.contact_pool and not cfg.contact_head:
-        raise ValueError("model.contact_pool pools by the contact logits of model.contact_head: set "
-                         "model.contact_head=True (and a loss.contact weight that trains it)")
+    # geometric solve
     if cfg.refine_iters and not cfg.contact_head:
         raise ValueError("model.refine_iters aligns the parts' predicted contact points: it needs "
                          "model.contact_head=True (a model trained with loss.contact)")
@@ -100,20 +82,24 @@ def init_params(key, config):
     if cfg.refine_overlap < 0 or (cfg.refine_overlap and not cfg.refine_greedy):
         raise ValueError("model.refine_overlap penalises the greedy assembly's pairs: it needs model.refine_greedy=True "
                          f"and must be >= 0 (got {cfg.refine_overlap})")
-    if cfg.part_context:
-        clash = [name for name, on in (("encoder != 'fa'", cfg.encoder != "fa"),
-                                       ("fa_branches != 'average'", cfg.fa_branches != "average"),
-                                       ("te", cfg.te)) if on]
-        if clash:
-            raise ValueError("model.part_context lets the parts of an object see each other inside the frame-averaged "
-                             "encoder (encoder='fa', fa_branches='average'); it does not combine with " + ", ".join(clash))
+    # training
+    if cfg.te_frame not in _TE_FRAMES:
+        raise ValueError(f"unknown te_frame {cfg.te_frame!r}; expected one of {_TE_FRAMES}")
+
+
+def init_params(key, config):
+    """Parameter pytree ``{"gen": {...}, "disc": {...}}``.
+
+    ``gen`` holds everything the generator optimiser trains (encoder with its contact head,
+    ``G`` projection when ``corr`` is on, pose head, decoder, the object stage's network);
+    ``disc`` the discriminator (empty when ``model.adv`` is off). There is no normalisation
+    state (see :mod:`jax_assembly.vn`).
+    """
+    cfg = model_config(config)
+    _check_sections(cfg)
     ks = jax.random.split(key, 7)
     f = cfg.f
     gen = {"encoder": encoder_init(ks[0], cfg), "head": pose_head_init(ks[2], cfg)}
-    if cfg.part_context:
-        g = gen["encoder"]["to_F"]["w"].shape[0]  # the pooled branch feature's width
-        gen["context"] = {"attn": context_init(ks[5], g, cfg.part_context, cfg.part_context_heads),
-                          "film": film_init(ks[6], cfg.part_context, g)}
     if cfg.corr:
         gen["g_proj"] = g_proj_init(ks[1], f)
     if cfg.object_pose:
@@ -147,8 +133,9 @@ def validate_inputs(parts, mask, allow_unbatched: bool = False):
         raise ValueError(f"mask must be [B, P] = {list(parts.shape[:2])}, got {list(mask.shape)}")
 
 
-def encode_parts(gen, pts_BxPxNx3, cfg, encode_one=encoder_apply):
-    """Encode every part -> ``(F, inv)`` ``[B, P, f, 3]`` (or whatever ``encode_one(params,
+def encode_parts(gen, pts_BxPxNx3, cfg, encode_one=encode_part):
+    """Encode every part -> ``(F, inv, contact)``: ``[B, P, f, 3]`` twice and ``[B, P, N]`` or
+    ``None`` (:func:`~jax_assembly.model.encoder.encode_part`; or whatever ``encode_one(params,
     pts_Nx3, cfg)`` returns for one part, with ``[B, P]`` in front of every output).
 
     By default all parts are encoded in one vmapped call (fastest). With
@@ -187,85 +174,104 @@ def placeholder_part(n: int):
     return jnp.asarray(pts - pts.mean(0), jnp.float32)
 
 
-def translation_context(inv_BxPxfx3, mask_BxP):
-    """``ctx [B, P, 2 f 3]``: each part's invariants next to the mean of the other valid parts'
-    (its own again when it is alone); padded parts contribute nothing. Invariant, and
-    unchanged by the order of the other parts."""
-    s = inv_BxPxfx3.reshape(inv_BxPxfx3.shape[:2] + (-1,))
-    return jnp.concatenate([s, mean_of_other_parts(s, mask_BxP)], axis=-1)
+def centre_parts(parts_BxPxNx3, mask_BxP):
+    """``(centred [B, P, N, 3], centroid [B, P, 3])``: every part moved to its point mean; padded
+    slots hold :func:`placeholder_part` (see there)."""
+    centroid = jnp.mean(parts_BxPxNx3, axis=-2)
+    centred = parts_BxPxNx3 - centroid[..., None, :]
+    placeholder = placeholder_part(parts_BxPxNx3.shape[-2]).astype(centred.dtype)
+    return jnp.where(mask_BxP[..., None, None], centred, placeholder), centroid
+
+
+def encode(gen, centred_BxPxNx3, cfg, whole_BxNx3=None):
+    """The encoder stage (section ``encoder``, with ``contact_head``): the centred parts ->
+    ``{"F", "inv"}`` ``[B, P, f, 3]``, with the contact head ``"contact_logits"`` ``[B, P, N]``.
+
+    ``whole_BxNx3`` (optional, same ``N``; the translation embedding's assembled shapes) is
+    centred and encoded in the same encoder call as the parts (one compiled encoder instead of
+    two); its equivariant feature is ``"F_whole"`` ``[B, f, 3]``."""
+    P = centred_BxPxNx3.shape[1]
+    x = centred_BxPxNx3
+    if whole_BxNx3 is not None:
+        whole = whole_BxNx3 - jnp.mean(whole_BxNx3, axis=-2, keepdims=True)
+        x = jnp.concatenate([x, whole[:, None]], axis=1)
+    F, inv, contact = encode_parts(gen, x, cfg)
+    out = {"F": F[:, :P], "inv": inv[:, :P]}
+    if whole_BxNx3 is not None:
+        out["F_whole"] = F[:, P]
+    if contact is not None:
+        out["contact_logits"] = contact[:, :P]
+    return out
+
+
+def pose(gen, F_BxPxfx3, inv_BxPxfx3, centroid_BxPx3, mask_BxP, cfg):
+    """The pose head stage (section ``pose_head``): ``H_i`` (the paper's part correlation with
+    ``model.corr``, else ``F_i``), then the head's pose of the centred part, turned into the pose
+    of the raw input points -> ``{"H", "rot", "trans"}``; padded parts get the identity."""
+    H = F_BxPxfx3
+    if cfg.corr:
+        # the paper's H_i = mean_j G_j F_i passes on only 4 vectors of F_i (see correlate);
+        # the residual form adds them to F_i itself
+        C = correlate(gen["g_proj"], F_BxPxfx3, inv_BxPxfx3, mask_BxP)
+        H = F_BxPxfx3 + C if cfg.corr_residual else C
+    R, t_c = pose_head_apply(gen["head"], H, cfg)
+    # the heads pose the centred part: R (x - c) + t_c = R x + (t_c - R c)
+    trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid_BxPx3)
+    R, trans = _mask_poses(R, trans, mask_BxP)
+    return {"H": H, "rot": R, "trans": trans}
+
+
+def solve_settings(config) -> dict:
+    """The geometric solve's section (``model.refine_*``) as the keywords of
+    :func:`~jax_assembly.model.refine.refine_poses` (``refine_iters`` -> ``iters``, ...)."""
+    cfg = model_config(config)
+    return {name[len("refine_"):]: getattr(cfg, name) for name in MODEL_SECTIONS["solve"]}
+
+
+def solve(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, config):
+    """The geometric solve (section ``solve``; inference only): the network's poses finished on
+    the parts' predicted contact points, by ICP, the search over start rotations or the greedy
+    pairwise assembly (:func:`~jax_assembly.model.refine.refine_poses`) -> ``(rot, trans)``."""
+    return refine_poses(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, **solve_settings(config))
 
 
 def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=True):
-    """Full forward pass. Returns a dict with
+    """Full forward pass: the stages of the module docstring. Returns a dict with
 
     ``rot`` ``[B, P, 3, 3]`` and ``trans`` ``[B, P, 3]`` (the pose of the raw input
     points: ``rot @ x + trans``), ``F``, ``inv``, ``H`` (``[B, P, f, 3]``) and
-    ``centroid`` ``[B, P, 3]``. Padded parts get the identity pose (inside the network they
-    are replaced by :func:`placeholder_part`, so no gradient is NaN).
+    ``centroid`` ``[B, P, 3]``; with the contact head ``contact_logits`` ``[B, P, N]``, with
+    ``whole_BxNx3`` ``F_whole`` (:func:`encode`). Padded parts get the identity pose (inside
+    the network they are replaced by :func:`placeholder_part`, so no gradient is NaN).
 
-    ``whole_BxNx3`` (optional, same ``N``): whole shapes encoded in the same
-    encoder call as the parts (one compiled encoder instead of two); their
-    equivariant features are returned as ``F_whole`` ``[B, f, 3]``.
-
-    With ``model.refine_iters`` (and ``refine``, which training turns off) the poses are then
-    refined by aligning the parts' predicted contact points (:mod:`jax_assembly.model.refine`);
-    the network's own poses are also returned as ``rot_net`` / ``trans_net``. With
-    ``model.object_pose`` (and ``refine``) the assembly is then moved as one by the object
-    stage (:func:`object_pose`); the poses before it are ``rot_parts`` / ``trans_parts``.
+    With ``model.refine_iters`` (and ``refine``, which training turns off) the geometric solve
+    finishes the poses (:func:`solve`); the network's own poses are then also returned as
+    ``rot_net`` / ``trans_net``. With ``model.object_pose`` (and ``refine``) the assembly is
+    then moved as one by the object stage (:func:`object_pose`); the poses before it are
+    ``rot_parts`` / ``trans_parts``.
     """
     cfg = model_config(config)
     validate_inputs(parts_BxPxNx3, mask_BxP)
     mask = mask_BxP.astype(bool)
     gen = params["gen"]
-    centroid = jnp.mean(parts_BxPxNx3, axis=-2)
-    centred = parts_BxPxNx3 - centroid[..., None, :]
-    placeholder = placeholder_part(parts_BxPxNx3.shape[-2]).astype(centred.dtype)
-    centred = jnp.where(mask[..., None, None], centred, placeholder)  # padded slots: see placeholder_part
-    if cfg.fa_branches == "hypotheses":
-        return _forward_hypotheses(gen, centred, centroid, mask, cfg)
-    extra = {}
-    if whole_BxNx3 is not None:
-        whole = whole_BxNx3 - jnp.mean(whole_BxNx3, axis=-2, keepdims=True)
-        F, inv = encode_parts(gen, jnp.concatenate([centred, whole[:, None]], axis=1), cfg)
-        extra["F_whole"] = F[:, -1]
-        F, inv = F[:, :-1], inv[:, :-1]
-    elif cfg.part_context or cfg.contact_head:
-        F, inv, contact = _encode_staged(gen, centred, mask, cfg)
-        if contact is not None and contact.ndim == 4:                       # model.pair_match: logits, descriptors
-            extra["pair_log_p"], extra["pair_logits"] = pair_match_logits(
-                gen["encoder"]["contact"]["pair"], contact[..., 0], contact[..., 1:], mask)
-            contact = contact[..., 0]
-        if contact is not None:
-            extra["contact_logits"] = contact
-    else:
-        F, inv = encode_parts(gen, centred, cfg)
-    H = F
-    if cfg.corr:
-        # the paper's H_i = mean_j G_j F_i passes on only 4 vectors of F_i (see correlate);
-        # the residual form adds them to F_i itself
-        C = correlate(gen["g_proj"], F, inv, mask)
-        H = F + C if cfg.corr_residual else C
-    R, t_c = pose_head_apply(gen["head"], H, cfg, translation_context(inv, mask) if cfg.trans_context else None)
-    # the heads pose the centred part: R (x - c) + t_c = R x + (t_c - R c)
-    trans = t_c - jnp.einsum("bpij,bpj->bpi", R, centroid)
-    R, trans = _mask_poses(R, trans, mask)
-    if cfg.refine_iters and refine:
-        extra.update(rot_net=R, trans_net=trans)
-        R, trans = refine_poses(parts_BxPxNx3, mask, R, trans, extra["contact_logits"], cfg.refine_iters,
-                                cfg.refine_fraction, cfg.refine_consensus, cfg.refine_starts, cfg.refine_greedy,
-                                cfg.refine_prior, pair_logits_BxPxPxN=extra.get("pair_logits"),
-                                overlap=cfg.refine_overlap)
-    if cfg.object_pose and refine:
-        extra.update(rot_parts=R, trans_parts=trans)
-        R, trans = object_pose(gen["object"], parts_BxPxNx3, mask, R, trans, cfg)
-    return {"rot": R, "trans": trans, "F": F, "inv": inv, "H": H, "centroid": centroid, **extra}
+    centred, centroid = centre_parts(parts_BxPxNx3, mask)
+    out = encode(gen, centred, cfg, whole_BxNx3)
+    out.update(pose(gen, out["F"], out["inv"], centroid, mask, cfg), centroid=centroid)
+    if refine and cfg.refine_iters:
+        out.update(rot_net=out["rot"], trans_net=out["trans"])
+        out["rot"], out["trans"] = solve(parts_BxPxNx3, mask, out["rot"], out["trans"], out["contact_logits"], cfg)
+    if refine and cfg.object_pose:
+        out.update(rot_parts=out["rot"], trans_parts=out["trans"])
+        out["rot"], out["trans"] = object_pose(gen["object"], parts_BxPxNx3, mask, out["rot"], out["trans"], cfg)
+    return out
 
 
 def object_pose(object_gen, parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, config):
-    """The object-pose stage: the parts posed by ``(R, trans)`` form one cloud of ``P * N``
-    points (a padded slot repeats a real part's posed points, round robin over the real
-    parts), which the object model (``object_gen``, of :func:`object_stage_config`) poses as
-    a single part; that pose ``(S, u)`` moves the whole assembly: ``(S R_i, S t_i + u)``.
+    """The object stage (section ``object``; inference only): the parts posed by ``(R, trans)``
+    form one cloud of ``P * N`` points (a padded slot repeats a real part's posed points, round
+    robin over the real parts), which the object model (``object_gen``, of
+    :func:`object_stage_config`) poses as a single part; that pose ``(S, u)`` moves the whole
+    assembly: ``(S R_i, S t_i + u)``.
 
     So the parts keep their relative poses and the object's orientation is read from all of
     them. The union is invariant to how the input parts were turned whenever the first
@@ -290,47 +296,10 @@ def object_pose(object_gen, parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, con
     return _mask_poses(R, trans, mask)
 
 
-def _encode_staged(gen, centred_BxPxNx3, mask_BxP, cfg):
-    """The frame-averaged encoder in two stages: every part's pooled branch features
-    (:func:`fa_pool`); with ``model.part_context`` the cross-part context of their branch
-    means scales and shifts them (:mod:`jax_assembly.model.context`); then the read-outs ->
-    ``(F, inv, contact)``: ``[B, P, f, 3]`` twice and the contact logits ``[B, P, N]`` (or
-    ``None`` without ``model.contact_head``)."""
-    g, frames, scale, contact = encode_parts(gen, centred_BxPxNx3, cfg, fa_pool)   # B x P x D x G, ...
-    if cfg.part_context:
-        z = context_apply(gen["context"]["attn"], jnp.mean(g, axis=2), mask_BxP, cfg.part_context_heads)
-        g = film_apply(gen["context"]["film"], z, g)
-    readout = functools.partial(fa_readout, gen["encoder"], cfg=cfg)
-    F_d, inv_d, score_d = jax.vmap(jax.vmap(readout))(g, frames, scale)
-    F, inv = jax.vmap(jax.vmap(fa_combine))(F_d, inv_d, score_d)
-    return F, inv, contact
-
-
 def _mask_poses(R, trans, mask):
-    """Padded parts (``mask`` False; ``R [B, P, ..., 3, 3]``, ``trans [B, P, ..., 3]``) get the identity pose."""
+    """Padded parts (``mask`` False; ``R [B, P, 3, 3]``, ``trans [B, P, 3]``) get the identity pose."""
     eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
-    m = mask.reshape(mask.shape + (1,) * (R.ndim - 2 - mask.ndim))
-    return jnp.where(m[..., None, None], R, eye), jnp.where(m[..., None], trans, 0.0)
-
-
-def _forward_hypotheses(gen, centred_BxPxNx3, centroid_BxPx3, mask_BxP, cfg):
-    """``model.fa_branches="hypotheses"``: the pose head on each of the D branches of
-    :func:`~jax_assembly.model.encoder.fa_encoder_branches`, and the best-scored branch's pose.
-
-    Also returns ``rot_hyp`` ``[B, P, D, 3, 3]``, ``trans_hyp`` ``[B, P, D, 3]`` and
-    ``branch_logits`` ``[B, P, D]``. A rotation of a part rotates its hypotheses and permutes
-    them with their scores, so the selected pose stays equivariant (ties aside: when the
-    flips map a part onto itself, its branches agree up to those flips and any is a pose)."""
-    B, P = centred_BxPxNx3.shape[:2]
-    F_d, inv_d, logits = encode_parts(gen, centred_BxPxNx3, cfg, fa_encoder_branches)   # B x P x D x ...
-    R_d, t_c = pose_head_apply(gen["head"], F_d, cfg)                           # B x P x D x 3 x 3, B x P x D x 3
-    trans_d = t_c - jnp.einsum("bpdij,bpj->bpdi", R_d, centroid_BxPx3)
-    R_d, trans_d = _mask_poses(R_d, trans_d, mask_BxP)
-    best = jnp.argmax(logits, axis=-1)                                          # B x P
-    pick = lambda x: jnp.take_along_axis(x, best.reshape(B, P, *(1,) * (x.ndim - 2)), axis=2)[:, :, 0]
-    F, inv = pick(F_d), pick(inv_d)
-    return {"rot": pick(R_d), "trans": pick(trans_d), "F": F, "inv": inv, "H": F, "centroid": centroid_BxPx3,
-            "rot_hyp": R_d, "trans_hyp": trans_d, "branch_logits": logits}
+    return jnp.where(mask[..., None, None], R, eye), jnp.where(mask[..., None], trans, 0.0)
 
 
 @functools.partial(jit, static_argnames=("config",))

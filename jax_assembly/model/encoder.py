@@ -12,7 +12,6 @@ Batch over parts with ``jax.vmap``.
 """
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -20,11 +19,10 @@ import jax.numpy as jnp
 
 from .. import geometry, graph, vn
 from ..ops import matmul_last
-from .heads import pair_init
 
 __all__ = ["vn_encoder_init", "vn_encoder_apply", "vn_edge_backbone", "dgcnn_encoder_init", "dgcnn_encoder_apply",
-           "fa_encoder_init", "fa_encoder_apply", "fa_encoder_branches", "fa_pool", "fa_readout", "fa_combine",
-           "encoder_init", "encoder_apply"]
+           "fa_encoder_init", "fa_encoder_apply", "fa_encoder_branches", "fa_combine", "contact_head_init",
+           "contact_head_apply", "encoder_init", "encoder_apply", "encode_part"]
 
 
 # ----------------------------------------------------------------------------- VN-DGCNN
@@ -39,19 +37,9 @@ _L = -2
 
 
 def _edge_block_apply(params, x_Nx3xC, idx_Nxk, norm_mode, eps=1e-5):
-    """VN block on the edge features of ``x``, with both linear maps applied before the gather.
-
-    With a ``cross`` entry (first layer only, ``model.edge_cross``) the edge feature gains
-    the channel ``x_j x x_i``, a pseudo-vector: the block is then SO(3)- but no longer
-    O(3)-equivariant, so it can tell a part from its mirror image.
-    """
+    """VN block on the edge features of ``x``, with both linear maps applied before the gather."""
     y = graph.edge_linear(params["lin"]["w"], x_Nx3xC, idx_Nxk, vec_axis=_L)
     d = graph.edge_linear(params["dir"]["w"], x_Nx3xC, idx_Nxk, vec_axis=_L)
-    if "cross" in params:
-        xj = jnp.take(x_Nx3xC[..., 0], idx_Nxk, axis=0)                    # N x k x 3
-        cr = jnp.cross(xj, jnp.broadcast_to(x_Nx3xC[:, None, :, 0], xj.shape))[..., None]
-        y = y + cr * params["cross"]["lin"]
-        d = d + cr * params["cross"]["dir"]
     y = vn.norm_apply(params["norm"], y, norm_mode, vec_axis=_L, eps=eps)
     return vn.directional_leaky_relu(y, d, vec_axis=_L)
 
@@ -59,12 +47,8 @@ def _edge_block_apply(params, x_Nx3xC, idx_Nxk, norm_mode, eps=1e-5):
 def vn_encoder_init(key, cfg):
     c = cfg.edge_channels
     ks = jax.random.split(key, 10)
-    conv1 = _edge_block_init(ks[0], 1, c)
-    if cfg.edge_cross:
-        k1, k2 = jax.random.split(ks[8])
-        conv1["cross"] = {"lin": vn._uniform(k1, (c,), 3), "dir": vn._uniform(k2, (c,), 3)}
-    p = {
-        "conv1": conv1,
+    return {
+        "conv1": _edge_block_init(ks[0], 1, c),
         "conv2": vn.block_init(ks[1], c, c),
         "conv3": _edge_block_init(ks[2], c, c),
         "conv4": vn.block_init(ks[3], c, c),
@@ -72,13 +56,6 @@ def vn_encoder_init(key, cfg):
         "conv6": vn.block_init(ks[5], 3 * c, cfg.feat_dim, share=True),
         "std": vn.std_feature_init(ks[6], cfg.f),
     }
-    if cfg.pool == "attention":
-        p["pool"] = vn.attention_pool_init(ks[9], cfg.feat_dim)
-    return p
-
-
-POOLS = ("mean", "attention")
-FEATURES = ("duplicate", "covariance")
 
 
 def vn_edge_backbone(params, pts_Nx3, cfg):
@@ -109,28 +86,12 @@ def vn_encoder_apply(params, pts_Nx3, cfg):
     shared-nonlinearity layer to ``feat_dim`` channels concatenated with its mean over
     points and mean-pooled (so ``F`` has ``2 * feat_dim`` channels whose halves
     coincide, as in the reference network), and a std-feature head for the invariant factor.
-    ``model.pool="attention"`` pools with invariant weights (:func:`vn.attention_pool_apply`),
-    ``model.features="covariance"`` makes the second half ``m C`` (second-order features).
     """
     mode = cfg.norm
     x, _ = vn_edge_backbone(params, pts_Nx3, cfg)                        # N x 3 x 3c
     x = vn.block_apply(params["conv6"], x, mode, vec_axis=_L, eps=cfg.norm_eps)  # N x 3 x feat
-    if cfg.pool == "attention":
-        m = vn.attention_pool_apply(params["pool"], x, axis=0, vec_axis=_L).T  # feat x 3
-    elif cfg.pool == "mean":
-        m = vn.mean_pool(x, axis=0).T                                    # feat x 3
-    else:
-        raise ValueError(f"unknown model.pool {cfg.pool!r}; expected one of {POOLS}")
-    if cfg.features == "covariance":
-        # second half: the pooled vectors times the part's trace-normalised second-moment
-        # matrix C (C -> Q C Q^T, so m C is equivariant), stable under resampling
-        C = pts_Nx3.T @ pts_Nx3 / pts_Nx3.shape[0]
-        second = m @ (C / (jnp.trace(C) + 1e-12))
-    elif cfg.features == "duplicate":
-        second = m                                                       # mean-pool of [x, mean(x)]
-    else:
-        raise ValueError(f"unknown model.features {cfg.features!r}; expected one of {FEATURES}")
-    F = jnp.concatenate([m, second], axis=0)
+    m = vn.mean_pool(x, axis=0).T                                        # feat x 3
+    F = jnp.concatenate([m, m], axis=0)                                  # mean-pool of [x, mean(x)]
     inv, _ = vn.std_feature_apply(params["std"], F, cfg.head_norm)
     return F, inv
 
@@ -257,118 +218,58 @@ def _frames(cfg, pts_Nx3):
 def fa_encoder_init(key, cfg):
     c, w, f = cfg.fa_channels, cfg.fa_width, cfg.f
     ks = jax.random.split(key, 7)
-    g = 2 * w + 1 + (w + 3 if cfg.contact_pool else 0)  # max-, mean-(, contact-)pooled features, log scale
+    g = 2 * w + 1  # max- and mean-pooled features, log scale
     params = {
         "edge1": _fa_edge_init(ks[0], 3, c),
         "edge2": _fa_edge_init(ks[1], c, c),
         "point": _scalar_block_init(ks[2], 3 + 2 * c, w),
-    }
-    if cfg.fa_mlp:
-        widths = (g,) + tuple(cfg.fa_mlp)
-        params["mlp"] = [_fa_mlp_layer_init(k, i, o)
-                         for k, i, o in zip(jax.random.split(ks[6], len(cfg.fa_mlp)), widths[:-1], widths[1:])]
-        g = widths[-1]
-    params.update({
         "to_F": _dense_init(ks[3], g, f * 3),
         "to_inv": _dense_init(ks[4], g, f * 3),
         "score": _dense_init(ks[5], g, 1),
-    })
-    if cfg.contact_mlp:
-        kc1, kc2 = jax.random.split(jax.random.fold_in(ks[6], 1))
-        params["contact"] = dict(_dense_init(kc2, cfg.contact_mlp, 1), ln=_layer_norm_init(cfg.contact_mlp),
-                                 hidden=_dense_init(kc1, w + 2 * w + 1, cfg.contact_mlp))
-        if cfg.pair_match:
-            params["contact"]["desc"] = _dense_init(jax.random.fold_in(kc1, 1), cfg.contact_mlp, cfg.pair_match, bias=False)
-            params["contact"]["pair"] = pair_init()
-    elif cfg.contact_head:
-        params["contact"] = _dense_init(jax.random.fold_in(ks[6], 1), w, 1)
+    }
+    if cfg.contact_head:
+        params["contact"] = contact_head_init(jax.random.fold_in(ks[6], 1), w, cfg.contact_mlp)
     return params
 
 
-def _fa_mlp_layer_init(key, c_in, c_out):
-    return dict(_dense_init(key, c_in, c_out), ln=_layer_norm_init(c_out))
-
-
-def _fa_mlp_apply(layers, g):
-    """The per-branch MLP on the pooled feature (``model.fa_mlp``): dense, LayerNorm, leaky ReLU.
-    Inside a branch everything is in the branch's frame, so any map keeps the equivariance."""
-    for p in layers:
-        g = jax.nn.leaky_relu(_layer_norm(g @ p["w"] + p["b"], p["ln"]), 0.2)
-    return g
-
-
-def _fa_branch(params, X_Nx3, idx_Nxk, log_scale, contact_pool=False):
-    """The point network on one branch's frame coordinates -> pooled feature ``[2 w + 1]``."""
+def _fa_branch(params, X_Nx3, idx_Nxk, log_scale):
+    """The point network on one branch's frame coordinates -> ``(pooled [2 w + 1], contact logits
+    [N] or None)``."""
     h1 = _fa_edge_apply(params["edge1"], X_Nx3, idx_Nxk)
     h2 = _fa_edge_apply(params["edge2"], h1, idx_Nxk)
     p = params["point"]
     h = jax.nn.leaky_relu(_layer_norm(_dense(jnp.concatenate([X_Nx3, h1, h2], -1), p["w"]), p), 0.2)
     pooled = jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), log_scale[None]])
-    if "contact" not in params:
-        return pooled, None
-    if "hidden" in params["contact"]:
-        # model.contact_mlp: every point's feature next to the part's pooled one, then an MLP
-        c = params["contact"]
-        z = _dense(h, c["hidden"]["w"][:h.shape[-1]]) + pooled @ c["hidden"]["w"][h.shape[-1]:] + c["hidden"]["b"]
-        z = jax.nn.leaky_relu(_layer_norm(z, c["ln"]), 0.2)
-        logit = z @ c["w"][:, 0] + c["b"][0]
-        if "desc" in c:                      # model.pair_match: the point descriptors travel with the logits
-            logit = jnp.concatenate([logit[:, None], _dense(z, c["desc"]["w"])], -1)             # N x (1 + D)
-    else:
-        logit = _dense(h, params["contact"]["w"])[:, 0] + params["contact"]["b"][0]
-    if contact_pool:
-        # model.contact_pool: the contact-weighted means of the point features and of the frame
-        # coordinates (where the fracture surface lies, in this branch's frame)
-        w = jax.nn.softmax(logit if logit.ndim == 1 else logit[:, 0])
-        pooled = jnp.concatenate([pooled, w @ h, w @ X_Nx3])
-    return pooled, logit
+    return pooled, (contact_head_apply(params["contact"], h, pooled) if "contact" in params else None)
 
 
-def fa_pool(params, pts_Nx3, cfg):
-    """The first half of :func:`fa_encoder_branches`: ``(g_DxG, frames_Dx3x3, scale,
-    contact_N)``, each branch's pooled feature (after ``model.fa_mlp``), the branch frames, the
-    RMS radius and, with ``model.contact_head``, every point's contact logit (the mean over the
-    branches of the contact head on its point feature: invariant; else ``None``; with
-    ``model.pair_match`` ``[N, 1 + D]``: the logit, then the point's descriptor, the branch mean of a
-    linear map of the contact MLP's hidden feature, also invariant). The mean of ``g``
-    over the branches is invariant (a rotation permutes the branches)."""
+def fa_encoder_branches(params, pts_Nx3, cfg):
+    """The branches of the frame-averaged network, not yet combined:
+    ``(F_Dxfx3, inv_Dxfx3, score_D, contact_N)``.
+
+    Branch ``d`` (frame ``E_d``, columns = axes) sees ``pts @ E_d / scale`` and gives a pooled
+    feature ``g_d``, read out as ``F_d = W_F(g_d) @ E_d.T`` (``f x 3``), ``inv_d = W_I(g_d)``
+    and a score ``s_d``. A rotation of the input rotates every ``F_d`` and permutes the
+    branches; ``inv_d`` and ``s_d`` are invariant. The kNN graph (on the points themselves)
+    is the same for every branch. ``contact_N`` is the branch mean of the contact head's
+    logits (invariant; ``None`` without ``model.contact_head``).
+    """
     frames, scale = _frames(cfg, pts_Nx3)
     idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)
     X = jnp.einsum("ni,dij->dnj", pts_Nx3, frames) / scale                  # D x N x 3
-    branch = functools.partial(_fa_branch, contact_pool=cfg.contact_pool)
-    g, contact = jax.vmap(branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
-    if "mlp" in params:
-        g = _fa_mlp_apply(params["mlp"], g)
-    return g, frames, scale, (None if contact is None else jnp.mean(contact, axis=0))
-
-
-def fa_readout(params, g_DxG, frames_Dx3x3, scale, cfg):
-    """The second half of :func:`fa_encoder_branches`: the read-outs of the pooled branch
-    features ``g`` -> ``(F_Dxfx3, inv_Dxfx3, score_D)``."""
+    g, contact = jax.vmap(_fa_branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
     f = cfg.f
-    F_d = (g_DxG @ params["to_F"]["w"] + params["to_F"]["b"]).reshape(-1, f, 3)
-    F_d = jnp.einsum("dfk,dik->dfi", F_d, frames_Dx3x3) * scale             # rotate back: W(g) @ E_d.T
-    inv_d = (g_DxG @ params["to_inv"]["w"] + params["to_inv"]["b"]).reshape(-1, f, 3)
-    return F_d, inv_d, g_DxG @ params["score"]["w"][:, 0] + params["score"]["b"][0]
+    F_d = (g @ params["to_F"]["w"] + params["to_F"]["b"]).reshape(-1, f, 3)
+    F_d = jnp.einsum("dfk,dik->dfi", F_d, frames) * scale                   # rotate back: W(g) @ E_d.T
+    inv_d = (g @ params["to_inv"]["w"] + params["to_inv"]["b"]).reshape(-1, f, 3)
+    score_d = g @ params["score"]["w"][:, 0] + params["score"]["b"][0]
+    return F_d, inv_d, score_d, (None if contact is None else jnp.mean(contact, axis=0))
 
 
 def fa_combine(F_Dxfx3, inv_Dxfx3, score_D):
     """The softmax(score)-weighted sums over the branches -> ``(F_fx3, inv_fx3)``."""
     pi = jax.nn.softmax(score_D)
     return jnp.einsum("d,dfi->fi", pi, F_Dxfx3), jnp.einsum("d,dfi->fi", pi, inv_Dxfx3)
-
-
-def fa_encoder_branches(params, pts_Nx3, cfg):
-    """The branches of the frame-averaged network, not yet combined:
-    ``(F_Dxfx3, inv_Dxfx3, score_D)``.
-
-    Branch ``d`` (frame ``E_d``, columns = axes) sees ``pts @ E_d / scale`` and gives a pooled
-    feature ``g_d``, read out as ``F_d = W_F(g_d) @ E_d.T`` (``f x 3``), ``inv_d = W_I(g_d)``
-    and a score ``s_d``. A rotation of the input rotates every ``F_d`` and permutes the
-    branches; ``inv_d`` and ``s_d`` are invariant. The kNN graph (on the points themselves)
-    is the same for every branch. (:func:`fa_pool` then :func:`fa_readout`.)
-    """
-    return fa_readout(params, *fa_pool(params, pts_Nx3, cfg)[:3], cfg)
 
 
 def fa_encoder_apply(params, pts_Nx3, cfg):
@@ -378,10 +279,34 @@ def fa_encoder_apply(params, pts_Nx3, cfg):
 
     A part that a sign flip of its principal axes maps onto itself (a box, a cylinder) gives
     four equal ``g_d``, and ``sum_d F_d`` cancels (the flips sum to zero): an equivariant
-    output cannot single out one of the poses such a part cannot tell apart
-    (``model.fa_branches="hypotheses"`` keeps the branches apart instead).
+    output cannot single out one of the poses such a part cannot tell apart.
     """
-    return fa_combine(*fa_encoder_branches(params, pts_Nx3, cfg))
+    return fa_combine(*fa_encoder_branches(params, pts_Nx3, cfg)[:3])
+
+
+# ----------------------------------------------------------------------------- contact head
+# Per-point logits of "touches another part" (``model.contact_head``), read off the frame-averaged
+# encoder's point features in every branch (its parameters live in the encoder's, under "contact");
+# the branch mean is invariant.
+
+def contact_head_init(key, width, mlp=0):
+    """A linear map of a point's ``width`` features, or with ``mlp > 0`` an MLP of that width on the
+    point's features next to the part's pooled ones (``2 width + 1``)."""
+    if not mlp:
+        return _dense_init(key, width, 1)
+    k_hidden, k_out = jax.random.split(key)
+    return dict(_dense_init(k_out, mlp, 1), ln=_layer_norm_init(mlp),
+                hidden=_dense_init(k_hidden, width + 2 * width + 1, mlp))
+
+
+def contact_head_apply(params, h_NxW, pooled_G):
+    """The contact logits ``[N]`` of one branch's point features ``h`` (and its pooled feature)."""
+    if "hidden" not in params:
+        return _dense(h_NxW, params["w"])[:, 0] + params["b"][0]
+    w = h_NxW.shape[-1]
+    z = _dense(h_NxW, params["hidden"]["w"][:w]) + pooled_G @ params["hidden"]["w"][w:] + params["hidden"]["b"]
+    z = jax.nn.leaky_relu(_layer_norm(z, params["ln"]), 0.2)
+    return z @ params["w"][:, 0] + params["b"][0]
 
 
 _ENCODERS = {"vn": (vn_encoder_init, vn_encoder_apply), "dgcnn": (dgcnn_encoder_init, dgcnn_encoder_apply),
@@ -401,3 +326,12 @@ def encoder_init(key, cfg):
 def encoder_apply(params, pts_Nx3, cfg):
     """One centred part -> ``(F_fx3, inv_fx3)`` with the configured encoder."""
     return _lookup(cfg)[1](params, pts_Nx3, cfg)
+
+
+def encode_part(params, pts_Nx3, cfg):
+    """The encoder stage on one centred part: ``(F_fx3, inv_fx3, contact_N)``, where ``contact_N``
+    is the contact head's logits (``model.contact_head``, frame-averaged encoder) or ``None``."""
+    if cfg.encoder == "fa":
+        F_d, inv_d, score_d, contact = fa_encoder_branches(params, pts_Nx3, cfg)
+        return (*fa_combine(F_d, inv_d, score_d), contact)
+    return (*encoder_apply(params, pts_Nx3, cfg), None)

@@ -77,11 +77,13 @@ its contact centroid and ``ANCHORS - 1`` contact points spread over its contact 
 start rotation is tried from ``ANCHORS ** 2`` offsets)."""
 
 
-def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPxN, iters: int,
+def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPxN, *, iters: int,
                  fraction: float = 0.15, consensus: bool = False, starts: int = 0, greedy: bool = False,
-                 prior: float = PRIOR, pair_logits_BxPxPxN=None, overlap: float = 0.0):
+                 prior: float = PRIOR, overlap: float = 0.0, pair_logits_BxPxPxN=None):
     """The poses after ``iters`` rounds of ICP between the parts' contact sets (see the module
-    docstring); ``fraction`` of every part's points form its contact set. Returns
+    docstring); ``fraction`` of every part's points form its contact set. The settings are
+    keyword-only and named as the ``model.refine_*`` section of the config (the geometric solve,
+    :func:`jax_assembly.model.solve`). Returns
     ``(rot, trans)``; padded parts keep theirs, and so does the anchor unless ``consensus``:
     then the refined assembly is finally moved by the one rigid motion that best maps all its
     points onto the network's assembly (every part votes for where the object is, not only the
@@ -102,7 +104,8 @@ def refine_poses(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, logits_BxPx
     anchor along the best-meeting pairs; then the joint ICP. A part's pose then depends on its
     neighbour's, not on the network's translation for it.
     ``prior`` is the search's penalty per radian of turn from the network's relative rotations
-    (0 trusts the contact points alone). ``pair_logits[b, i, j, n]`` (greedy only), where given,
+    (0 trusts the contact points alone). ``pair_logits[b, i, j, n]`` (greedy only; no model
+    predicts them now: the true ones are ``losses.pair_contact_labels``), where given,
     say how likely point n of part i meets part j: each pair is then registered by its own
     sets, the ``fraction`` of i's points with the highest logits for j against those of j for
     i, instead of the parts' whole contact sets (a piece with several neighbours meets each

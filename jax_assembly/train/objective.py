@@ -26,9 +26,7 @@ GENERATOR_TERMS = {
     "recon": ("recon", lambda c: losses.reconstruction_loss(c["recon"](), c["gt_pts"], c["mask"])),
     "embed": ("embed", lambda c: losses.embedding_loss(c["H"], c["F_whole"], c["mask"], c["R_embed"])),
     "adv": ("adv", lambda c: losses.generator_adversarial_loss(c["score_fake"]())),
-    "branch": ("branch", lambda c: losses.branch_loss(c["branch_logits"], c["winner"], c["mask"])),
     "contact": ("contact", lambda c: losses.contact_loss(c["contact_logits"], c["contact_labels"](), c["mask"])),
-    "pair_contact": ("pair_contact", lambda c: losses.pair_contact_loss(c["pair_log_p"], c["pair_labels"](), c["mask"])),
 }
 
 
@@ -63,8 +61,7 @@ def generator_loss(params, batch, key, config: Config):
     n = pts.shape[2]
     k_te, k_adv = jax.random.split(key)
     k_sym = jax.random.fold_in(key, 2)
-    on = {"recon": mcfg.recon, "embed": mcfg.te, "adv": mcfg.adv, "branch": mcfg.fa_branches == "hypotheses",
-          "contact": mcfg.contact_head, "pair_contact": bool(mcfg.pair_match)}
+    on = {"recon": mcfg.recon, "embed": mcfg.te, "adv": mcfg.adv, "contact": mcfg.contact_head}
     weights = {name: getattr(w, field) for name, (field, _) in GENERATOR_TERMS.items() if on.get(name, True)}
     weights = {name: v for name, v in weights.items() if v}
     whole = None
@@ -73,12 +70,8 @@ def generator_loss(params, batch, key, config: Config):
         idx, _ = subsample_valid(k_te, mask, n, n)
         whole = take_points(gt_pts, idx)
     out = forward(params, pts, mask, mcfg, whole_BxNx3=whole, refine=False)  # training poses the network's own
-    R, t, winner = out["rot"], out["trans"], None
-    if "rot_hyp" in out:
-        # winner takes all: the pose terms see each part's hypothesis closest to the ground truth
-        R, t, winner = losses.best_hypothesis(out["rot_hyp"], out["trans_hyp"], batch["rot"], batch["trans"], mask,
-                                              batch.get("azimuth_free"), w.rot, w.trans, w.trans_dist)
-    elif "azimuth_free" in batch:
+    R, t = out["rot"], out["trans"]
+    if "azimuth_free" in batch:
         R, t = losses.best_azimuth(R, t, batch["rot"], batch["trans"], mask, batch["azimuth_free"])
     if w.symmetric != "none":
         idx, valid = subsample_valid(k_sym, mask, n, min(SYMMETRY_POINTS, pts.shape[1] * n))
@@ -94,11 +87,8 @@ def generator_loss(params, batch, key, config: Config):
         "R": R, "t": t, "R_gt": batch["rot"], "t_gt": batch["trans"], "mask": mask,
         "pred_pts": pred_pts, "gt_pts": gt_pts, "H": out["H"], "F_whole": out.get("F_whole"),
         "R_embed": R if mcfg.te_frame == "assembled" else None,
-        "branch_logits": out.get("branch_logits"), "winner": winner,
         "contact_logits": out.get("contact_logits"),
         "contact_labels": lambda: losses.contact_labels(gt_pts, mask, w.contact_radius),
-        "pair_log_p": out.get("pair_log_p"),
-        "pair_labels": lambda: losses.pair_contact_labels(gt_pts, mask, w.contact_radius),
         "recon": lambda: decode(params, out["inv"], mcfg),
         "score_fake": lambda: discriminate(params["disc"], aux["fake"], aux["valid"], mcfg),
     }
