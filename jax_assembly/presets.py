@@ -127,7 +127,7 @@ def mating_object() -> Config:
     two posed pieces give it), warm-started from the shipped ``mating`` model. At inference it
     poses the union of the parts as a first stage placed them (``mating_contact``'s network and
     contact refinement), so the assembly's orientation comes from the whole object instead of
-    its largest part; ``scripts/attach_object_pose.py`` joins the two into one checkpoint.
+    its largest part; ``scripts/together/attach_object_pose.py`` joins the two into one checkpoint.
 
     Expected: 10000 steps (batch 8 objects) on 2 cores, about 75 minutes at 0.38 s per step
     (and the ``mating`` data): whole-object validation PA 46.4 -> 74.3 %. Joined to the shipped

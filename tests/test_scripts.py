@@ -1,4 +1,4 @@
-"""The study scripts under ``scripts/`` are code: each answers ``--help`` (which runs its
+"""The study scripts under ``scripts/<study>/`` are code: each answers ``--help`` (which runs its
 imports), the table and plot scripts run on the committed results, every shell script parses,
 and none reaches into a private name of the package.
 
@@ -16,22 +16,23 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
-PY_SCRIPTS = sorted(p.name for p in SCRIPTS.glob("*.py"))
-SH_SCRIPTS = sorted(p.name for p in SCRIPTS.glob("*.sh"))
+PY_SCRIPTS = sorted(str(p.relative_to(SCRIPTS)) for p in SCRIPTS.glob("*/*.py"))   # study/name.py
+SH_SCRIPTS = sorted(str(p.relative_to(SCRIPTS)) for p in SCRIPTS.glob("*/*.sh"))
+HELPERS = sorted(p.name for p in SCRIPTS.glob("*.py"))                              # what the studies share
 
 # name, script, arguments ({tmp} is a scratch folder): tiny real inputs, the committed results
 RUNS = [
-    ("make_tables", "make_tables.py", ["--out", "{tmp}/tables.md"]),
-    ("make_tables_perf", "make_tables.py", ["perf", "--out", "{tmp}/perf.md"]),
-    ("probe_table", "probe_table.py", ["docs/results/probe/probe300"]),
-    ("probe_table_translation", "probe_table.py", ["docs/results/probe/translation"]),
-    ("probe14_table", "probe14_table.py", []),
-    ("together_table", "together_table.py", []),
-    ("recipe_table", "recipe_table.py", []),
-    ("plot_wallclock", "plot_wallclock.py",
+    ("make_tables", "paper_architecture/make_tables.py", ["--out", "{tmp}/tables.md"]),
+    ("make_tables_perf", "paper_architecture/make_tables.py", ["perf", "--out", "{tmp}/perf.md"]),
+    ("probe_table", "probe/probe_table.py", ["docs/results/probe/probe300"]),
+    ("probe_table_translation", "probe/probe_table.py", ["docs/results/probe/translation"]),
+    ("probe14_table", "mating/probe14_table.py", []),
+    ("together_table", "together/together_table.py", []),
+    ("recipe_table", "ablations/recipe_table.py", []),
+    ("plot_wallclock", "mating/plot_wallclock.py",
      ["{tmp}/curves.png", "shipped=docs/results/shipped/mating/mating_24k.metrics.jsonl"]),
-    ("neighbor_max_ab", "neighbor_max_ab.py", ["--points", "16", "--k", "4", "--channels", "4", "--batch", "2",
-                                               "--reps", "1"]),
+    ("neighbor_max_ab", "performance/neighbor_max_ab.py", ["--points", "16", "--k", "4", "--channels", "4",
+                                                           "--batch", "2", "--reps", "1"]),
 ]
 
 DRIVER = r"""
@@ -69,8 +70,13 @@ def runs(tmp_path_factory):
 
 
 def test_the_scripts_folder_is_what_is_listed():
+    """One folder a study, each listed in scripts/README.md; only the shared helpers at the top."""
     assert len(PY_SCRIPTS) >= 19 and len(SH_SCRIPTS) >= 6
+    assert HELPERS == ["common.py"] and not list(SCRIPTS.glob("*.sh"))
     assert not list((ROOT / "docs" / "results").rglob("*.py")), "scripts belong in scripts/"
+    index = (SCRIPTS / "README.md").read_text()
+    for folder in sorted({p.split("/")[0] for p in PY_SCRIPTS + SH_SCRIPTS}):
+        assert f"`{folder}/`" in index, f"scripts/README.md does not list {folder}/"
 
 
 @pytest.mark.parametrize("script", PY_SCRIPTS)
@@ -86,7 +92,7 @@ def test_shell_scripts_parse(script):
     assert proc.returncode == 0, proc.stderr
 
 
-@pytest.mark.parametrize("script", PY_SCRIPTS)
+@pytest.mark.parametrize("script", PY_SCRIPTS + HELPERS)
 def test_only_the_public_api(script):
     """No ``jax_assembly._module`` and no ``_name`` imported from the package."""
     tree = ast.parse((SCRIPTS / script).read_text())
@@ -161,7 +167,7 @@ def test_docs_name_only_committed_files():
             if not target.startswith(("http", "#", "mailto:")):
                 if not (doc.parent / target.split("#")[0]).exists():
                     missing.append(f"{doc.relative_to(ROOT)}: {target}")
-        for m in re.finditer(r"(docs/results/[\w./-]+|scripts/[\w.]+\.(?:py|sh))", text):
+        for m in re.finditer(r"(docs/results/[\w./-]+|scripts/[\w./]+\.(?:py|sh))", text):
             path = m.group(1).rstrip(".,")
             if text[m.end():m.end() + 1] in ("{", "*"):  # a pattern such as reference_{mating,fracture}.json
                 continue

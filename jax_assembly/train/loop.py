@@ -223,7 +223,7 @@ def train(
     if config.model.object_pose:
         raise ValueError("model.object_pose is an inference stage and is not trained here: train the object "
                          "model on whole objects (data.whole_object=True, e.g. --config mating_object) and join it "
-                         "to the first stage with jax_assembly.train.attach_object_pose (scripts/attach_object_pose.py)")
+                         "to the first stage with jax_assembly.train.attach_object_pose (scripts/together/attach_object_pose.py)")
     os.makedirs(workdir, exist_ok=True)
     with open(os.path.join(workdir, "config.json"), "w") as f:
         json.dump(to_dict(config), f, indent=2, sort_keys=True)

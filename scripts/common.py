@@ -1,0 +1,27 @@
+"""What the study scripts share: the repository's folders and a run's training record.
+
+The scripts live one folder a study below ``scripts/`` (scripts/README.md); one that needs this
+module puts ``scripts/`` on its path first::
+
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from common import RESULTS, train_record
+"""
+import json
+import os
+import sys
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(REPO, "docs", "results")
+if REPO not in sys.path:
+    sys.path.insert(0, REPO)  # the package, also where it is not installed
+
+
+def train_record(name, folder):
+    """(steps trained, wall minutes of training) from ``<folder>/<name>.metrics.jsonl``: the train
+    records' times only (validation records carry their own evaluation time)."""
+    path = os.path.join(folder, f"{name}.metrics.jsonl")
+    if not os.path.exists(path):
+        return None, None
+    recs = [json.loads(l) for l in open(path) if l.strip()]
+    train = [r for r in recs if r["split"] == "train"]
+    return (train[-1]["step"] if train else None), sum(r.get("time", 0.0) for r in train) / 60.0
