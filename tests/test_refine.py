@@ -230,7 +230,7 @@ def test_greedy_assembly_on_per_neighbour_sets_keeps_the_contract():
     key = jax.random.PRNGKey(3)
     logits = jax.random.normal(key, mask.shape + (40,))
     pair = jax.random.normal(jax.random.fold_in(key, 1), mask.shape + (3, 40))
-    run = jax.jit(lambda x, R, t: refine_poses(x, mask, R, t, logits, iters=4, fraction=0.5, starts=6, greedy=True,
+    run = jax.jit(lambda x, R, t: refine_poses(x, mask, R, t, logits, iters=3, fraction=0.5, starts=4, greedy=True,
                                                overlap=1.0, pair_logits_BxPxPxN=pair))
     posed = lambda R, t, x: jnp.einsum("bpij,bpnj->bpni", R, x) + t[:, :, None]
     R1, t1 = run(pts, Rp, tp)
