@@ -27,7 +27,10 @@ import statistics
 import sys
 import time
 
-import torch
+try:
+    import torch
+except ModuleNotFoundError:   # --help works without it; a run needs torch (CPU) in its own venv
+    torch = None
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from make_fixture import _quat_to_rmat, load_release  # noqa: E402
@@ -109,6 +112,8 @@ def main(argv=None):
     ap.add_argument("--bench", default=None, help="a bin/bench --out JSON from the same sitting")
     ap.add_argument("--out", default="bench_release.json")
     args = ap.parse_args(argv)
+    if torch is None:
+        sys.exit("this script needs torch (CPU) in its own virtual environment: see docs/research/release-parity.md")
     torch.set_num_threads(args.threads)
     rel = load_release(os.path.abspath(args.release))
     runs = []

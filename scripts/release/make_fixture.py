@@ -39,7 +39,10 @@ import sys
 import types
 
 import numpy as np
-import torch
+try:
+    import torch
+except ModuleNotFoundError:   # --help works without it; a run needs torch (CPU) in its own venv
+    torch = None
 
 SEED = 0
 B, N, K = 3, 32, 8          # parts per batch, points per part, neighbours
@@ -308,6 +311,8 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "tests", "data",
                                                   "release_parity.npz"))
     args = ap.parse_args(argv)
+    if torch is None:
+        sys.exit("this script needs torch (CPU) in its own virtual environment: see docs/research/release-parity.md")
     torch.set_num_threads(1)
     fix = build(load_release(os.path.abspath(args.release)))
     meta = dict(modules=fix.meta, seed=SEED, torch=torch.__version__, B=B, N=N, K=K)
