@@ -17,7 +17,6 @@ __all__ = [
     "knn_vectors",
     "gather_neighbors",
     "edge_features",
-    "edge_features_cross",
     "edge_linear",
     "neighbor_max",
 ]
@@ -64,13 +63,6 @@ def edge_features(x_NxCx3, idx_Nxk):
     xj = gather_neighbors(x_NxCx3, idx_Nxk)
     xi = jnp.broadcast_to(x_NxCx3[:, None], xj.shape)
     return jnp.concatenate([xj - xi, xi], axis=-2)
-
-
-def edge_features_cross(x_NxCx3, idx_Nxk):
-    """Edge features with the cross-product term ``[x_j - x_i, x_i, x_j x x_i]`` -> ``[N, k, 3C, 3]``."""
-    xj = gather_neighbors(x_NxCx3, idx_Nxk)
-    xi = jnp.broadcast_to(x_NxCx3[:, None], xj.shape)
-    return jnp.concatenate([xj - xi, xi, jnp.cross(xj, xi)], axis=-2)
 
 
 def edge_linear(w_Ox2C, x_NxCx3, idx_Nxk, vec_axis=-1):

@@ -49,7 +49,7 @@ __all__ = [
     "leaky_relu_init", "leaky_relu_apply", "directional_leaky_relu",
     "norm_init", "norm_apply",
     "block_init", "block_apply",
-    "mean_pool", "max_pool_init", "max_pool_apply", "attention_pool_init", "attention_pool_apply",
+    "mean_pool", "max_pool_init", "max_pool_apply",
     "std_feature_init", "std_feature_apply",
     "invariant_norms",
 ]
@@ -265,25 +265,6 @@ def max_pool_apply(params, x_xNxCx3, axis=-3, mask=None, vec_axis=-1):
     best = jnp.argmax(score, axis=axis)
     idx = jnp.expand_dims(jnp.expand_dims(best, axis), vec_axis)
     return jnp.squeeze(jnp.take_along_axis(x_xNxCx3, idx, axis=axis), axis)
-
-
-def attention_pool_init(key, c):
-    """Scores for attention pooling: per channel, an affine map of the point's ``c`` vector norms."""
-    kw, _ = jax.random.split(key)
-    return {"w": _uniform(kw, (c, c), c), "b": jnp.zeros((c,), jnp.float32)}
-
-
-def attention_pool_apply(params, x_xNxCx3, axis=-3, vec_axis=-1):
-    """Invariant-weighted pooling: channel ``c`` pools ``sum_n a_nc x_nc`` with weights
-    ``a_nc = softmax_n(W |x_n| + b)_c`` computed from the (invariant) vector norms of each
-    point. Equivariant, and for non-uniform weights a weighted centroid of the features
-    instead of their mean, which on a centred part cancels to sampling noise."""
-    axis = axis % x_xNxCx3.ndim
-    norms = invariant_norms(x_xNxCx3, vec_axis)                      # [..., N, C]
-    logits = norms @ params["w"].T + params["b"]
-    n_axis = axis if axis < x_xNxCx3.ndim + vec_axis else axis - 1   # the point axis of ``norms``
-    a = jax.nn.softmax(logits, axis=n_axis)
-    return jnp.sum(jnp.expand_dims(a, vec_axis) * x_xNxCx3, axis=axis)
 
 
 # ----------------------------------------------------------------------------- invariants

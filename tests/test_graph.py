@@ -66,9 +66,6 @@ def test_edge_features_layout_and_values():
     j = int(idx[i, s])
     np.testing.assert_allclose(np.asarray(e[i, s, :4]), np.asarray(x[j] - x[i]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(e[i, s, 4:]), np.asarray(x[i]), atol=1e-6)
-    ec = graph.edge_features_cross(x, idx)
-    assert ec.shape == (12, 5, 12, 3)
-    np.testing.assert_allclose(np.asarray(ec[i, s, 8:]), np.cross(np.asarray(x[j]), np.asarray(x[i])), atol=1e-6)
 
 
 def test_edge_features_permutation_equivariant():
