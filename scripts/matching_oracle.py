@@ -1,0 +1,189 @@
+#!/usr/bin/env python3
+"""What assembling from point matches can do, given the matches (jax_assembly.model.matching):
+every sample of the fracture benchmark's split gets its ground-truth matches
+(``matching.true_matches``: the points of a piece within ``--eps`` of another piece in the
+assembled frame, each with its nearest point there), optionally only ``count`` of them per ordered
+pair (``--counts``, 0: all), a fraction of them pointing at random points instead (``--outliers``),
+and random matches between pieces that do not touch (``--spurious``); then RANSAC per pair and the
+global solve. Every row reports pairwise success (the neighbour pairs whose best hypothesis puts
+piece i within the PA threshold of its place next to piece j at its true pose; "any": one of the
+kept hypotheses does), the pairs the solve accepted that do not touch, PA* of the solve and of its
+spanning tree alone, PA with the anchor given its true pose (what PA would be with a perfect pose
+of the whole object: matching alone gives no absolute pose), and seconds per sample (after
+compilation; the compile is reported apart). The input poses know nothing: the matching reads
+only the input points and the matches (indices), whatever the input rotations.
+
+    python -u scripts/matching_oracle.py --limit 24 --counts 0 40 20 10 --outliers 0 --out docs/results/matching/oracle_counts.val24.json
+
+The split is built as the ``fracture`` preset builds it (``ensure_benchmark``) unless its split
+file is already there.
+"""
+import argparse
+import functools
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_assembly import geometry as g
+from jax_assembly import metrics, presets
+from jax_assembly.model import matching as mt
+from jax_assembly.train.data import ensure_benchmark, open_split
+
+
+@functools.lru_cache(maxsize=None)
+def _true(eps, count):
+    return jax.jit(jax.vmap(lambda p, m, r, t, k: mt.true_matches(p, m, r, t, eps=eps, count=count, key=k)))
+
+
+def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious):
+    """The corrupted ground-truth matches of a batch (see the module doc)."""
+    B, P, N, _ = points.shape
+    k1, k2, k3 = jax.random.split(key, 3)
+    m = _true(eps, count)(points, mask, rot, trans, jax.random.split(k1, B))
+    if outliers > 0:
+        m = jax.vmap(lambda mm, k: mt.corrupt_matches(mm, outliers, N, k))(m, jax.random.split(k2, B))
+    if spurious > 0:
+        m = jax.vmap(lambda mm, mk, k: mt.spurious_matches(mm, mk, spurious, N, k))(m, mask, jax.random.split(k3, B))
+    return m
+
+
+@jax.jit
+def _pair_correct(points, R_gt, t_gt, rot, trans):
+    """``[P, P, T]``: piece i posed by ``G_j^gt M_ij`` within the PA threshold of its true pose."""
+    P, _, T = rot.shape[:3]
+    Rp, tp = g.compose_poses(R_gt[None, :, None], t_gt[None, :, None], rot, trans)      # [i, j, T]
+    gt = g.apply_pose(R_gt, t_gt, points)                                                # P x N x 3
+
+    def one(i):
+        pred = g.apply_pose(Rp[i], tp[i], points[i][None, None])                         # P x T x N x 3
+        return g.chamfer_distance(pred, gt[i][None, None]) < metrics.PA_THRESHOLD
+    return jax.lax.map(one, jnp.arange(P))
+
+
+def run_row(ds, n, args, count, outliers, spurious):
+    kw = dict(hypotheses=args.hypotheses, tol=args.tol, keep=args.keep, overlap=args.overlap, icp_iters=args.icp,
+              min_score=args.min_score, solve_iters=args.solve_iters, final_icp=args.final_icp,
+              cycles=not args.no_cycles)
+    acc = {k: [] for k in ("pa_star", "pa_star_tree", "pa_anchor_given", "parts")}
+    pair_ok, pair_any, sizes, false_acc, nonneigh, placed = [], [], [], 0, 0, []
+    seconds, compile_s = 0.0, 0.0
+    key = jax.random.PRNGKey(args.seed)
+    for bi, lo in enumerate(range(0, n, args.batch)):
+        idx = args.start + np.arange(lo, min(n, lo + args.batch)) * args.every
+        b = ds.batch(idx)
+        pts, mask, R, t = (jnp.asarray(b[k]) for k in ("points", "mask", "rot", "trans"))
+        kb = jax.random.fold_in(key, bi)
+        truth = _true(args.eps, 0)(pts, mask, R, t, jax.random.split(kb, len(idx)))
+        touch = np.asarray(jnp.sum(truth.weight, -1) + jnp.swapaxes(jnp.sum(truth.weight, -1), 1, 2))  # B x P x P
+        m = make_matches(pts, mask, R, t, kb, args.eps, count, outliers, spurious)
+        t0 = time.perf_counter()
+        sol, hyps = mt.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
+        jax.block_until_ready(sol.rot)
+        dt = time.perf_counter() - t0
+        if bi == 0:   # the first call compiles: time it again
+            compile_s = dt
+            t0 = time.perf_counter()
+            sol, hyps = mt.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
+            jax.block_until_ready(sol.rot)
+            dt = time.perf_counter() - t0
+        seconds += dt
+        met = metrics.object_metrics(pts, mask, sol.rot, sol.trans, R, t)
+        tree = metrics.object_metrics(pts, mask, sol.tree_rot, sol.tree_trans, R, t)
+        Ra, ta = metrics.anchored_poses(sol.rot, sol.trans, R, t, sol.anchor)
+        given = metrics.object_metrics(pts, mask, Ra, ta, R, t)
+        acc["pa_star"] += list(np.asarray(met["pa_anchored"]))
+        acc["pa_star_tree"] += list(np.asarray(tree["pa_anchored"]))
+        acc["pa_anchor_given"] += list(np.asarray(given["pa"]))
+        acc["parts"] += list(np.asarray(b["num_parts"]).astype(int))
+        maskn = np.asarray(mask)
+        accepted = np.asarray(sol.accepted)
+        for s in range(len(idx)):
+            ok = np.asarray(_pair_correct(pts[s], R[s], t[s], hyps.rot[s], hyps.trans[s]))   # P x P x T
+            P = maskn.shape[1]
+            upper = np.triu(np.ones((P, P), bool), 1) & maskn[s][:, None] & maskn[s][None, :]
+            neigh = upper & (touch[s] >= args.min_touch)
+            good = np.asarray(hyps.score[s]) > 0
+            pair_ok += list(ok[..., 0][neigh] & good[..., 0][neigh])
+            pair_any += list(np.any(ok & good, -1)[neigh])
+            sizes += list(touch[s][neigh])
+            non = upper & (touch[s] == 0)
+            nonneigh += int(non.sum())
+            false_acc += int((accepted[s] & non).sum())
+            placed.append(float(np.asarray(sol.placed[s])[maskn[s]].mean()))
+        print(f"  {lo + len(idx)} samples: PA* {100 * np.mean(acc['pa_star']):.1f} % (tree "
+              f"{100 * np.mean(acc['pa_star_tree']):.1f} %), pairs {100 * np.mean(pair_ok):.1f} %", flush=True)
+    parts = np.asarray(acc["parts"])
+    by = {}
+    for name, sel in (("2-3", parts <= 3), ("4-5", (parts >= 4) & (parts <= 5)), ("6-8", parts >= 6)):
+        if sel.any():
+            by[name] = {"samples": int(sel.sum()), "pa_star": float(np.mean(np.asarray(acc["pa_star"])[sel]))}
+    return {
+        "count": count, "outliers": outliers, "spurious": spurious, "samples": int(len(parts)),
+        "pa_star": float(np.mean(acc["pa_star"])), "pa_star_tree": float(np.mean(acc["pa_star_tree"])),
+        "pa_anchor_given": float(np.mean(acc["pa_anchor_given"])),
+        "pair_success": float(np.mean(pair_ok)), "pair_success_any": float(np.mean(pair_any)),
+        "neighbour_pairs": int(len(pair_ok)), "median_interface": float(np.median(sizes)),
+        "non_touching_pairs": nonneigh, "non_touching_accepted": false_acc,
+        "placed": float(np.mean(placed)), "by_pieces": by,
+        "seconds_per_sample": seconds / len(parts), "compile_seconds": compile_s,
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="fracture")
+    p.add_argument("--split", default="val")
+    p.add_argument("--limit", type=int, default=24, help="this many samples (0: the whole split)")
+    p.add_argument("--every", type=int, default=1, help="take every k-th sample of the split")
+    p.add_argument("--start", type=int, default=0, help="the first sample")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--eps", type=float, default=mt.EPS, help="radius of a true match")
+    p.add_argument("--counts", type=int, nargs="+", default=[0], help="matches kept per ordered pair (0: all)")
+    p.add_argument("--outliers", type=float, nargs="+", default=[0.0], help="fractions of matches made random")
+    p.add_argument("--spurious", type=int, nargs="+", default=[0],
+                   help="random matches given to every pair that does not touch")
+    p.add_argument("--hypotheses", type=int, default=128)
+    p.add_argument("--tol", type=float, default=mt.TOL)
+    p.add_argument("--keep", type=int, default=4)
+    p.add_argument("--overlap", type=float, default=0.0)
+    p.add_argument("--icp", type=int, default=0, help="ICP rounds finishing each pair's best hypothesis")
+    p.add_argument("--final-icp", type=int, default=0, help="joint ICP rounds after the global solve")
+    p.add_argument("--min-score", type=float, default=mt.MIN_SCORE)
+    p.add_argument("--solve-iters", type=int, default=8)
+    p.add_argument("--no-cycles", action="store_true", help="no triangle weighting in the global solve")
+    p.add_argument("--min-touch", type=int, default=6,
+                   help="a pair counts as neighbours with at least this many true matches (both directions)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out")
+    args = p.parse_args()
+    cfg = presets.get(args.preset)
+    if not os.path.isfile(os.path.join(cfg.data.root, f"{cfg.data.subset_name}.{args.split}.txt")):
+        ensure_benchmark(cfg.data)
+    ds = open_split(cfg.data, args.split)
+    n = (len(ds) - args.start) // args.every
+    n = min(args.limit, n) if args.limit else n
+    rows = []
+    for count in args.counts:
+        for outliers in args.outliers:
+            for spurious in args.spurious:
+                print(f"count {count or 'all'}, outliers {outliers}, spurious {spurious}", flush=True)
+                rows.append(run_row(ds, n, args, count, outliers, spurious))
+                print(json.dumps(rows[-1]), flush=True)
+    doc = {"command": "python scripts/matching_oracle.py " + " ".join(sys.argv[1:]), "preset": args.preset, "split": args.split, "samples": n, "start": args.start, "every": args.every, "eps": args.eps,
+           "hypotheses": args.hypotheses, "tol": args.tol, "keep": args.keep, "overlap": args.overlap,
+           "icp": args.icp, "final_icp": args.final_icp, "min_score": args.min_score,
+           "solve_iters": args.solve_iters, "cycles": not args.no_cycles, "min_touch": args.min_touch, "seed": args.seed,
+           "devices": str(jax.devices()), "rows": rows}
+    if args.out:
+        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(doc, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
