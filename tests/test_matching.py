@@ -60,12 +60,17 @@ def _assemble():
     return jax.jit(lambda p, m, mm, k: fn(p, m, mm, k)[0])
 
 
-def _ransac(**kw):
-    return jax.jit(functools.partial(mt.ransac_pose, **kw))
+_ransac = jax.jit(functools.partial(mt.ransac_pose, hypotheses=128, keep=3))
+_solve = jax.jit(mt.global_solve)
+
+
+@functools.lru_cache(maxsize=None)
+def _true_fn(eps):
+    return jax.jit(functools.partial(mt.true_matches, eps=eps))
 
 
 def _true(pts, mask, rot, trans, eps=EPS):
-    return jax.jit(functools.partial(mt.true_matches, eps=eps))(pts, mask, rot, trans)
+    return _true_fn(eps)(pts, mask, rot, trans)
 
 
 def _exact_layout():
@@ -135,16 +140,15 @@ def test_kabsch_recovers_a_haar_random_motion_and_matches_scipy():
     motion; on noisy weighted matches it is scipy's weighted ``align_vectors`` of the centred sets."""
     rng = np.random.default_rng(0)
     Qs = np.asarray(g.random_rotation(jax.random.PRNGKey(0), (4,)))
-    fit = _ransac(hypotheses=16, tol=0.05, keep=2)
     for Q in Qs:
-        src = rng.normal(size=(40, 3)).astype(np.float32)
+        src = rng.normal(size=(80, 3)).astype(np.float32)
         t = rng.normal(size=3).astype(np.float32)
         dst = src @ Q.T + t
-        R, tt, score, inl = fit(jnp.asarray(src), jnp.asarray(dst), jnp.ones(40), jax.random.PRNGKey(1))
+        R, tt, score, inl = _ransac(jnp.asarray(src), jnp.asarray(dst), jnp.ones(80), jax.random.PRNGKey(1), tol=0.05)
         np.testing.assert_allclose(np.asarray(R[0]), Q, atol=1e-5)
         np.testing.assert_allclose(np.asarray(tt[0]), t, atol=1e-5)
-        assert float(inl[0]) == 40 and float(score[0]) == pytest.approx(40, abs=1e-3)
-        w = rng.uniform(0.2, 1.0, 40)
+        assert float(inl[0]) == 80 and float(score[0]) == pytest.approx(80, abs=1e-3)
+        w = rng.uniform(0.2, 1.0, 80)
         noisy = dst + 0.03 * rng.normal(size=dst.shape)
         R, tt = rigid_fit(jnp.asarray(src), jnp.asarray(noisy, jnp.float32), jnp.asarray(w, jnp.float32))
         cs, cd = np.average(src, 0, weights=w), np.average(noisy, 0, weights=w)
@@ -161,7 +165,8 @@ def test_ransac_consensus_by_hand():
     dst = src.at[:4].add(jnp.array([1.0, 0, 0])).at[4:6].set(jnp.array([[9.0, 0, 0], [0, 9, 0]]))
     dst = dst.at[6].set(src[6] + jnp.array([1.0, 0, 0]))
     w = jnp.array([1.0, 1, 1, 1, 1, 1, 0])
-    R, t, score, inl = _ransac(hypotheses=64, tol=0.1, keep=3)(src, dst, w, jax.random.PRNGKey(0))
+    pad = lambda x: jnp.concatenate([x, jnp.zeros((80 - 7,) + x.shape[1:])])   # 73 matches of weight 0
+    R, t, score, inl = _ransac(pad(src), pad(dst), pad(w), jax.random.PRNGKey(0), tol=0.1)
     np.testing.assert_allclose(np.asarray(R[0]), np.eye(3), atol=1e-5)
     np.testing.assert_allclose(np.asarray(t[0]), [1, 0, 0], atol=1e-5)
     assert float(inl[0]) == 4 and float(score[0]) == pytest.approx(4.0, abs=1e-4)
@@ -170,9 +175,9 @@ def test_ransac_consensus_by_hand():
 
 @pytest.mark.parametrize("fraction", [0.5, 0.7])
 def test_ransac_recovers_the_pose_with_outliers(fraction):
-    """80 matches, ``fraction`` of them pointing at random points, the rest exact: 256 hypotheses
-    find the motion (at 70 % an all-inlier triplet has odds 2.7 % a draw; none in 256 draws has
-    odds 1e-3, and the seed is fixed)."""
+    """80 matches, ``fraction`` of them pointing at random points, the rest exact: 128 hypotheses
+    find the motion (at 70 % an all-inlier triplet has odds 2.7 % a draw; none in 128 draws has
+    odds 3 %, and the seed is fixed)."""
     rng = np.random.default_rng(5)
     Q = np.asarray(g.random_rotation(jax.random.PRNGKey(9)))
     src = rng.uniform(-0.2, 0.2, (80, 3)).astype(np.float32)
@@ -180,8 +185,7 @@ def test_ransac_recovers_the_pose_with_outliers(fraction):
     dst = src @ Q.T + t
     bad = rng.permutation(80)[: int(fraction * 80)]
     dst[bad] = rng.uniform(-0.2, 0.2, (len(bad), 3)) @ Q.T + t
-    R, tt, score, inl = _ransac(hypotheses=256, tol=0.01, keep=4)(jnp.asarray(src), jnp.asarray(dst), jnp.ones(80),
-                                                                  jax.random.PRNGKey(2))
+    R, tt, score, inl = _ransac(jnp.asarray(src), jnp.asarray(dst), jnp.ones(80), jax.random.PRNGKey(2), tol=0.01)
     np.testing.assert_allclose(np.asarray(R[0]), Q, atol=2e-5)
     np.testing.assert_allclose(np.asarray(tt[0]), t, atol=2e-5)
     good = 80 - len(bad)
@@ -206,7 +210,7 @@ def _exact_hypotheses(rot, trans, score, keep=2, seed=0):
 def test_global_solve_recovers_every_pose_from_exact_pairs():
     pts, mask, rot, trans = _layout(P=6, N=64, seed=2)
     score = jnp.asarray(np.random.default_rng(0).uniform(10, 30, (6, 6)), jnp.float32)
-    sol = jax.jit(mt.global_solve)(pts, mask, _exact_hypotheses(rot, trans, score))
+    sol = _solve(pts, mask, _exact_hypotheses(rot, trans, score), cycles=jnp.asarray(True))
     assert _anchored_error(sol, rot, trans, pts, mask) < 1e-4
     assert int(sol.anchor) == int(g.largest_part(pts[None], mask[None])[0])
     np.testing.assert_allclose(np.asarray(sol.rot[sol.anchor]), np.eye(3), atol=1e-6)
@@ -230,10 +234,10 @@ def test_global_solve_outvotes_one_corrupted_pair():
     R = h.rot.at[up, lo, 0].set(Rw @ h.rot[up, lo, 0])
     t = h.trans.at[up, lo, 0].add(jnp.array([0.2, -0.1, 0.3]))
     h = mt.symmetric_hypotheses(R, t, h.score)
-    naive = jax.jit(functools.partial(mt.global_solve, cycles=False))(pts, mask, h)
+    naive = _solve(pts, mask, h, cycles=jnp.asarray(False))
     assert int(naive.parent[other]) == anchor
     assert _anchored_error(naive, rot, trans, pts, mask) > 0.1
-    sol = jax.jit(mt.global_solve)(pts, mask, h)
+    sol = _solve(pts, mask, h, cycles=jnp.asarray(True))
     assert int(sol.parent[other]) != anchor
     assert _anchored_error(sol, rot, trans, pts, mask) < 1e-4
     accepted = np.asarray(sol.accepted)
@@ -256,21 +260,23 @@ def test_assemble_from_true_matches_places_every_piece():
 
 
 def test_padded_slots_are_ignored():
-    """Two more slots, their points on piece 0 in the assembled frame: the valid pieces get the same
-    poses (the RANSAC draws are keyed by the pair, not by the number of slots), the padded ones the
-    identity and no placement."""
-    pts, mask, rot, trans, matches = _exact_layout()
+    """The last of five slots padded: whatever its points (zeros, or piece 0's points in the
+    assembled frame, where they would match), the valid pieces get the same poses, all placed, and
+    the padded slot gets the identity and no placement."""
+    pts, mask, rot, trans, _ = _exact_layout()
+    mask = mask.at[4].set(False)
     key = jax.random.PRNGKey(0)
-    sol = _assemble()(pts, mask, matches, key)
-    pp, pm, pr, pt = _pad(pts, mask, rot, trans, 2)
-    pp = pp.at[5:].set(g.apply_pose(rot[0], trans[0], pts[0]))
-    solp = jax.jit(functools.partial(mt.assemble, hypotheses=64, tol=TOL, keep=3))(pp, pm, _true(pp, pm, pr, pt, 1e-4),
-                                                                                  key)[0]
-    assert _anchored_error(sol, rot, trans, pts, mask) < 1e-4
-    np.testing.assert_allclose(np.asarray(solp.rot[:5]), np.asarray(sol.rot), atol=1e-5)
-    np.testing.assert_allclose(np.asarray(solp.trans[:5]), np.asarray(sol.trans), atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(solp.rot[5:]), np.broadcast_to(np.eye(3), (2, 3, 3)))
-    assert not np.asarray(solp.placed[5:]).any()
+    zero = pts.at[4].set(0.0)
+    sol = _assemble()(zero, mask, _true(zero, mask, rot, trans, 1e-4), key)
+    junk = pts.at[4].set(g.apply_pose(jnp.swapaxes(rot[4], 0, 1), -jnp.swapaxes(rot[4], 0, 1) @ trans[4],
+                                      g.apply_pose(rot[0], trans[0], pts[0])))
+    solj = _assemble()(junk, mask, _true(junk, mask, rot, trans, 1e-4), key)
+    assert _anchored_error(sol, rot, trans, zero, mask) < 1e-4
+    np.testing.assert_allclose(np.asarray(solj.rot[:4]), np.asarray(sol.rot[:4]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(solj.trans[:4]), np.asarray(sol.trans[:4]), atol=1e-5)
+    for s in (sol, solj):
+        np.testing.assert_array_equal(np.asarray(s.rot[4]), np.eye(3))
+        np.testing.assert_array_equal(np.asarray(s.placed), [True, True, True, True, False])
 
 
 def test_equivariance_to_a_uniformly_random_rotation_of_one_input():

@@ -508,9 +508,8 @@ def global_solve(points_PxNx3, mask_P, hyps: Hypotheses, min_score: float = MIN_
     cR, ct, cs = hyps.rot, hyps.trans, hyps.score                                        # P x P x T ...
     ok_c = cs >= min_score
     edge = _valid_pairs(mask) & jnp.any(ok_c, -1)
-    if cycles:
-        support, tri = cycle_support(mom, hyps, edge, min_score, cycle_tol)
-        cs = cs * (1.0 + support) / (1.0 + tri[..., None])
+    support, tri = cycle_support(mom, hyps, edge, min_score, cycle_tol)
+    cs = jnp.where(cycles, cs * (1.0 + support) / (1.0 + tri[..., None]), cs)     # cycles may be traced
     best_c = jnp.argmax(jnp.where(ok_c, cs, -1.0), -1)
     best_s = jnp.max(jnp.where(ok_c, cs, 0.0), -1)
     R, t, parent, reached = _spanning_tree(anchor, edge, best_s, cR, ct, best_c)
