@@ -4,7 +4,8 @@ every sample of the fracture benchmark's split gets its ground-truth matches
 (``matching.true_matches``: the points of a piece within ``--eps`` of another piece in the
 assembled frame, each with its nearest point there), optionally only ``count`` of them per ordered
 pair (``--counts``, 0: all), a fraction of them pointing at random points instead (``--outliers``),
-and random matches between pieces that do not touch (``--spurious``); then RANSAC per pair and the
+and random matches between pieces that do not touch (``--spurious``; ``--consistent``: a patch of
+one laid rigidly on the other instead); then RANSAC per pair and the
 global solve. Every row reports pairwise success (the neighbour pairs whose best hypothesis puts
 piece i within the PA threshold of its place next to piece j at its true pose; "any": one of the
 kept hypotheses does), the pairs the solve accepted that do not touch, PA* of the solve and of its
@@ -16,7 +17,8 @@ only the input points and the matches (indices), whatever the input rotations.
     python -u scripts/matching_oracle.py --limit 24 --counts 0 40 20 10 --outliers 0 --out docs/results/matching/oracle_counts.val24.json
 
 The split is built as the ``fracture`` preset builds it (``ensure_benchmark``) unless its split
-file is already there.
+file is already there. ``python scripts/matching_oracle.py --table FILE...`` prints the results
+files as one markdown table.
 """
 import argparse
 import functools
@@ -40,7 +42,7 @@ def _true(eps, count):
     return jax.jit(jax.vmap(lambda p, m, r, t, k: mt.true_matches(p, m, r, t, eps=eps, count=count, key=k)))
 
 
-def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious):
+def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious, consistent=False):
     """The corrupted ground-truth matches of a batch (see the module doc)."""
     B, P, N, _ = points.shape
     k1, k2, k3 = jax.random.split(key, 3)
@@ -48,7 +50,8 @@ def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious):
     if outliers > 0:
         m = jax.vmap(lambda mm, k: mt.corrupt_matches(mm, outliers, N, k))(m, jax.random.split(k2, B))
     if spurious > 0:
-        m = jax.vmap(lambda mm, mk, k: mt.spurious_matches(mm, mk, spurious, N, k))(m, mask, jax.random.split(k3, B))
+        m = jax.jit(jax.vmap(lambda mm, pp, mk, k: mt.spurious_matches(mm, pp, mk, spurious, k, consistent)))(
+            m, points, mask, jax.random.split(k3, B))
     return m
 
 
@@ -80,7 +83,7 @@ def run_row(ds, n, args, count, outliers, spurious):
         kb = jax.random.fold_in(key, bi)
         truth = _true(args.eps, 0)(pts, mask, R, t, jax.random.split(kb, len(idx)))
         touch = np.asarray(jnp.sum(truth.weight, -1) + jnp.swapaxes(jnp.sum(truth.weight, -1), 1, 2))  # B x P x P
-        m = make_matches(pts, mask, R, t, kb, args.eps, count, outliers, spurious)
+        m = make_matches(pts, mask, R, t, kb, args.eps, count, outliers, spurious, args.consistent)
         t0 = time.perf_counter()
         sol, hyps = mt.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
         jax.block_until_ready(sol.rot)
@@ -134,7 +137,30 @@ def run_row(ds, n, args, count, outliers, spurious):
     }
 
 
+def table(paths):
+    """The markdown table of the results files ``paths`` (one row per configuration)."""
+    head = ("| matches per pair and direction | outliers | matches per non-touching pair | cycle weighting "
+            "| pairs right (best / any kept) % | non-touching pairs accepted | PA* % | PA* of the tree alone % "
+            "| PA, anchor given % | s / sample |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for path in paths:
+        with open(path) as f:
+            doc = json.load(f)
+        for r in doc["rows"]:
+            lines.append(
+                f"| {r['count'] or 'all'} | {100 * r['outliers']:.0f} % "
+                f"| {(str(r['spurious']) + (' (a patch laid on)' if doc.get('consistent_spurious') else ' (random)')) if r['spurious'] else '-'} "
+                f"| {'yes' if doc.get('cycles', True) else 'no'} "
+                f"| {100 * r['pair_success']:.1f} / {100 * r['pair_success_any']:.1f} "
+                f"| {r['non_touching_accepted']} of {r['non_touching_pairs']} | **{100 * r['pa_star']:.1f}** "
+                f"| {100 * r['pa_star_tree']:.1f} | {100 * r['pa_anchor_given']:.1f} | {r['seconds_per_sample']:.2f} |")
+    return "\n".join(lines)
+
+
 def main():
+    if sys.argv[1:2] == ["--table"]:
+        print(table(sys.argv[2:]))
+        return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="fracture")
     p.add_argument("--split", default="val")
@@ -147,6 +173,8 @@ def main():
     p.add_argument("--outliers", type=float, nargs="+", default=[0.0], help="fractions of matches made random")
     p.add_argument("--spurious", type=int, nargs="+", default=[0],
                    help="random matches given to every pair that does not touch")
+    p.add_argument("--consistent", action="store_true",
+                   help="the spurious matches lay a patch of one piece rigidly on the other (not random points)")
     p.add_argument("--hypotheses", type=int, default=128)
     p.add_argument("--tol", type=float, default=mt.TOL)
     p.add_argument("--keep", type=int, default=4)
@@ -177,7 +205,8 @@ def main():
     doc = {"command": "python scripts/matching_oracle.py " + " ".join(sys.argv[1:]), "preset": args.preset, "split": args.split, "samples": n, "start": args.start, "every": args.every, "eps": args.eps,
            "hypotheses": args.hypotheses, "tol": args.tol, "keep": args.keep, "overlap": args.overlap,
            "icp": args.icp, "final_icp": args.final_icp, "min_score": args.min_score,
-           "solve_iters": args.solve_iters, "cycles": not args.no_cycles, "min_touch": args.min_touch, "seed": args.seed,
+           "solve_iters": args.solve_iters, "cycles": not args.no_cycles,
+           "consistent_spurious": args.consistent, "min_touch": args.min_touch, "seed": args.seed,
            "devices": str(jax.devices()), "rows": rows}
     if args.out:
         os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

@@ -172,17 +172,34 @@ def corrupt_matches(matches: Matches, fraction: float, num_points: int, key):
     return matches._replace(dst=jnp.where(bad & (matches.weight > 0), rand, matches.dst))
 
 
-def spurious_matches(matches: Matches, mask_P, count: int, num_points: int, key):
+def spurious_matches(matches: Matches, points_PxNx3, mask_P, count: int, key, consistent: bool = False):
     """The matches with every valid pair that has none (pieces that do not touch) given ``count``
-    matches between uniformly random points of the two (weight 1, in the first ``count`` slots): a
-    matcher that always names partners, also between pieces that never meet."""
-    P, _, K = matches.weight.shape
-    count = min(count, K)
+    matches (weight 1, in the first ``count`` slots): a matcher that names partners also between
+    pieces that never meet. Random points of both pieces, or with ``consistent`` a wrong placement
+    that a rigid motion explains: the ``count`` points of i nearest to a random point ``a`` of i,
+    turned by a Haar-random ``Q`` about ``a`` and put on a random point ``b`` of j, each matched to the
+    point of j nearest to where it lands (a patch of i laid on a wall of j it does not meet)."""
+    P, N, _ = points_PxNx3.shape
+    K = matches.weight.shape[-1]
+    count = min(count, K, N)
     empty = (jnp.sum(matches.weight, -1) == 0) & _valid_pairs(mask_P)              # P x P
-    k1, k2 = jax.random.split(key)
-    rs = jax.random.randint(k1, (P, P, K), 0, num_points, dtype=matches.src.dtype)
-    rd = jax.random.randint(k2, (P, P, K), 0, num_points, dtype=matches.dst.dtype)
+    k1, k2, k3 = jax.random.split(key, 3)
     slot = (jnp.arange(K) < count)[None, None] & empty[..., None]
+    if not consistent:
+        rs = jax.random.randint(k1, (P, P, K), 0, N, dtype=matches.src.dtype)
+        rd = jax.random.randint(k2, (P, P, K), 0, N, dtype=matches.dst.dtype)
+    else:
+        ii, jj = _pairs(P)
+        a = points_PxNx3[ii, jax.random.randint(k1, (P, P), 0, N)]                   # P x P x 3
+        b = points_PxNx3[jj, jax.random.randint(k2, (P, P), 0, N)]
+        Q = g.random_rotation(k3, (P, P))
+        d2 = jnp.sum((points_PxNx3[:, None] - a[:, :, None]) ** 2, -1)                 # [i, j, n]: n of i to a
+        _, near = jax.lax.top_k(-d2, count)                                            # P x P x count
+        x = points_PxNx3[ii[..., None], near]                                          # P x P x count x 3
+        y = jnp.einsum("ijab,ijkb->ijka", Q, x - a[:, :, None]) + b[:, :, None]
+        nn = jnp.argmin(jax.vmap(jax.vmap(g.pairwise_sq_dists))(y, points_PxNx3[jj]), -1)
+        pad = lambda v: jnp.concatenate([v, jnp.zeros((P, P, K - count), v.dtype)], -1)
+        rs, rd = pad(near.astype(matches.src.dtype)), pad(nn.astype(matches.dst.dtype))
     return Matches(jnp.where(slot, rs, matches.src), jnp.where(slot, rd, matches.dst),
                    jnp.where(slot, 1.0, matches.weight).astype(matches.weight.dtype))
 
