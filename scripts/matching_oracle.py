@@ -42,6 +42,11 @@ def _true(eps, count):
     return jax.jit(jax.vmap(lambda p, m, r, t, k: mt.true_matches(p, m, r, t, eps=eps, count=count, key=k)))
 
 
+@functools.lru_cache(maxsize=None)
+def _spurious(count, consistent):
+    return jax.jit(jax.vmap(lambda mm, pp, mk, k: mt.spurious_matches(mm, pp, mk, count, k, consistent)))
+
+
 def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious, consistent=False):
     """The corrupted ground-truth matches of a batch (see the module doc)."""
     B, P, N, _ = points.shape
@@ -50,8 +55,7 @@ def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious, 
     if outliers > 0:
         m = jax.vmap(lambda mm, k: mt.corrupt_matches(mm, outliers, N, k))(m, jax.random.split(k2, B))
     if spurious > 0:
-        m = jax.jit(jax.vmap(lambda mm, pp, mk, k: mt.spurious_matches(mm, pp, mk, spurious, k, consistent)))(
-            m, points, mask, jax.random.split(k3, B))
+        m = _spurious(spurious, consistent)(m, points, mask, jax.random.split(k3, B))
     return m
 
 

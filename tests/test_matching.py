@@ -139,15 +139,15 @@ def test_corrupted_and_spurious_matches():
     a = jnp.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0], [6.0, 0, 0]])
     pts = jnp.stack([a, a + jnp.array([0.01, 0, 0]), a + 100.0, a])
     mask = jnp.array([True, True, True, False])
-    m = mt.true_matches(pts, mask, jnp.broadcast_to(jnp.eye(3), (4, 3, 3)), jnp.zeros((4, 3)), eps=0.05)
+    m = _true(pts, mask, jnp.broadcast_to(jnp.eye(3), (4, 3, 3)), jnp.zeros((4, 3)), eps=0.05)
     np.testing.assert_array_equal(np.asarray(m.weight).sum(-1), [[0, 4, 0, 0], [4, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]])
-    c = mt.corrupt_matches(m, 1.0, 4, jax.random.PRNGKey(0))
+    c = jax.jit(mt.corrupt_matches, static_argnums=(1, 2))(m, 1.0, 4, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(np.asarray(c.weight), np.asarray(m.weight))
     np.testing.assert_array_equal(np.asarray(c.src), np.asarray(m.src))
     assert (np.asarray(c.dst)[0, 1] != np.asarray(m.dst)[0, 1]).any()        # 4 draws of 4 points
     np.testing.assert_array_equal(np.asarray(c.dst)[0, 2], np.asarray(m.dst)[0, 2])
     for consistent in (False, True):
-        sp = mt.spurious_matches(m, pts, mask, 2, jax.random.PRNGKey(1), consistent=consistent)
+        sp = jax.jit(mt.spurious_matches, static_argnums=(3, 5))(m, pts, mask, 2, jax.random.PRNGKey(1), consistent)
         np.testing.assert_array_equal(np.asarray(sp.weight).sum(-1),
                                       [[0, 4, 2, 0], [4, 0, 2, 0], [2, 2, 0, 0], [0, 0, 0, 0]])
         np.testing.assert_array_equal(np.asarray(sp.weight)[:2, :2], np.asarray(m.weight)[:2, :2])
