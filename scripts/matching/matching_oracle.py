@@ -14,10 +14,10 @@ of the whole object: matching alone gives no absolute pose), and seconds per sam
 compilation; the compile is reported apart). The input poses know nothing: the matching reads
 only the input points and the matches (indices), whatever the input rotations.
 
-    python -u scripts/matching_oracle.py --limit 24 --counts 0 40 20 10 --outliers 0 --out docs/results/matching/oracle_counts.val24.json
+    python -u scripts/matching/matching_oracle.py --limit 24 --counts 0 40 20 10 --outliers 0 --out docs/results/matching/oracle_counts.val24.json
 
 The split is built as the ``fracture`` preset builds it (``ensure_benchmark``) unless its split
-file is already there. ``python scripts/matching_oracle.py --table FILE...`` prints the results
+file is already there. ``python scripts/matching/matching_oracle.py --table FILE...`` prints the results
 files as one markdown table.
 """
 import argparse
@@ -206,7 +206,7 @@ def main():
                 print(f"count {count or 'all'}, outliers {outliers}, spurious {spurious}", flush=True)
                 rows.append(run_row(ds, n, args, count, outliers, spurious))
                 print(json.dumps(rows[-1]), flush=True)
-    doc = {"command": "python scripts/matching_oracle.py " + " ".join(sys.argv[1:]), "preset": args.preset, "split": args.split, "samples": n, "start": args.start, "every": args.every, "eps": args.eps,
+    doc = {"command": "python scripts/matching/matching_oracle.py " + " ".join(sys.argv[1:]), "preset": args.preset, "split": args.split, "samples": n, "start": args.start, "every": args.every, "eps": args.eps,
            "hypotheses": args.hypotheses, "tol": args.tol, "keep": args.keep, "overlap": args.overlap,
            "icp": args.icp, "final_icp": args.final_icp, "min_score": args.min_score,
            "solve_iters": args.solve_iters, "cycles": not args.no_cycles,
