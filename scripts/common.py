@@ -4,7 +4,7 @@ The scripts live one folder a study below ``scripts/`` (scripts/README.md); one 
 module puts ``scripts/`` on its path first::
 
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from common import RESULTS, train_record
+    from common import RESULTS, train_record, write_json
 """
 import json
 import os
@@ -25,3 +25,10 @@ def train_record(name, folder):
     recs = [json.loads(l) for l in open(path) if l.strip()]
     train = [r for r in recs if r["split"] == "train"]
     return (train[-1]["step"] if train else None), sum(r.get("time", 0.0) for r in train) / 60.0
+
+
+def write_json(path, doc):
+    """Write ``doc`` to ``path`` (indented), making its folder first."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=1)

@@ -27,10 +27,13 @@ import os
 import sys
 import time
 
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from common import write_json  # noqa: E402  (scripts/common.py)
 from jax_assembly import geometry as g
 from jax_assembly import metrics, presets
 from jax_assembly.model import matching as mt
@@ -213,9 +216,7 @@ def main():
            "consistent_spurious": args.consistent, "min_touch": args.min_touch, "seed": args.seed,
            "devices": str(jax.devices()), "rows": rows}
     if args.out:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(doc, f, indent=1)
+        write_json(args.out, doc)
 
 
 if __name__ == "__main__":

@@ -10,13 +10,16 @@ set holds (recall).
     python scripts/together/contact_transfer.py mating_object data/external external --repeats 8 --out docs/results/together/external/contact_transfer.json
 """
 import argparse
-import json
 import os
+import sys
+
 
 import jax.numpy as jnp
 import numpy as np
 
-import jax_assembly as ja
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from common import write_json  # noqa: E402  (scripts/common.py)
+import jax_assembly as ja  # noqa: E402
 from jax_assembly import geometry as g
 from jax_assembly import losses
 from jax_assembly.data import open_dataset
@@ -63,9 +66,7 @@ def main():
         print(f"{name}: {len(h)} parts, precision of the top {args.fraction:.0%} {h.mean():.3f} "
               f"(a random choice: the contact share {s.mean():.3f}), share of the contact points in it {r.mean():.3f}")
     if args.out:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(out, f, indent=1)
+        write_json(args.out, out)
 
 
 if __name__ == "__main__":
