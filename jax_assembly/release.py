@@ -25,6 +25,17 @@ in this project's layout: points ``[B, N, 3]``, vector features ``[B, ..., C, 3]
 ``tests/test_release_parity.py`` compares them, and this project's own encoder, with the
 release (the fixture of ``scripts/release/make_fixture.py``); docs/research/release-parity.md
 lists what is covered and where this project differs.
+
+Training step
+-------------
+:func:`vnn_loss` is the release's training loss (``VNNModel._loss_function`` with the weights
+and the mean over objects of ``BaseModel.loss_function``): VN_DGCNN on every part, Ori_Regressor
+on its ``F``, the 6D rotation of :func:`release_rotation`, :func:`pose_losses`, batch norm in
+train mode over the valid parts. :func:`from_release_vnn` converts a whole ``VNNModel`` state
+dict (``encoder.*``, ``pose_predictor.*``), and :func:`vnn_train_step` is one optimiser step
+(the release trains with ``torch.optim.Adam``; pass ``optax.adam`` with its hyper-parameters).
+``scripts/release/same_curve.py`` runs 50 such steps beside the release's own
+(docs/results/release/same_curve.json); ``tests/test_release_curve.py`` reruns the first ones.
 """
 from __future__ import annotations
 
@@ -33,13 +44,14 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from . import batch_norm, geometry, graph, vn
 from .model.correlation import dense_G
 
 __all__ = ["RELEASE_EPS", "MODULES", "from_release", "to_release", "block_apply", "edge_block_apply",
            "std_feature_apply", "vn_dgcnn_apply", "ori_regressor_apply", "mlp_decoder_apply", "release_rotation",
-           "pose_losses"]
+           "pose_losses", "VNN_PARTS", "from_release_vnn", "to_release_vnn", "vnn_loss", "vnn_train_step"]
 
 RELEASE_EPS = 1e-9
 """``EPS`` of the release's ``vn_layers.py``: added to ``|d|^2`` in its leaky ReLU and to the
@@ -269,11 +281,20 @@ def mlp_decoder_apply(params, stats, G_Bxfxf, n_points, train, mask_B=None):
 
 
 def release_rotation(r6_xx2x3):
-    """The release's rotation from its two predicted vectors (rows of ``r6``): Gram-Schmidt with
-    the orthonormal vectors as *rows*, i.e. ``geometry.rotation_6d_to_matrix(r6)`` transposed
-    (this project's MLP head uses the columns)."""
-    r6 = r6_xx2x3.reshape(r6_xx2x3.shape[:-2] + (6,))
-    return jnp.swapaxes(geometry.rotation_6d_to_matrix(r6), -1, -2)
+    """The release's rotation from its two predicted vectors (rows of ``r6``): its ``bgs``,
+    Gram-Schmidt with the orthonormal vectors as *rows*, i.e. ``geometry.rotation_6d_to_matrix(r6)``
+    transposed (this project's MLP head uses the columns). The normalisations are the release's
+    ``F.normalize``, ``v / max(|v|, 1e-12)``; ``geometry.gram_schmidt`` divides by
+    ``sqrt(|v|^2 + 1e-12)`` instead, which differs by ``5e-13 / |v|^2`` relative: below a float32
+    rounding, 1e-11 of a float64 rotation here (docs/research/release-parity.md, "Same run,
+    same curve")."""
+    def normalize(v):
+        return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+    a1, a2 = r6_xx2x3[..., 0, :], r6_xx2x3[..., 1, :]
+    b1 = normalize(a1)
+    b2 = normalize(a2 - jnp.sum(b1 * a2, axis=-1, keepdims=True) * b1)
+    return jnp.stack([b1, b2, jnp.cross(b1, b2)], axis=-2)
 
 
 def pose_losses(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, rot_loss="geo"):
@@ -293,3 +314,63 @@ def pose_losses(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, rot_loss="geo"):
         raise ValueError(f"unknown rot_loss {rot_loss!r}; expected 'geo' or 'L1'")
     rot, trans = per_object(r), per_object(jnp.sum((t_gt - t_BxPx3) ** 2, axis=-1))
     return rot, trans, jnp.mean(rot + trans)
+
+
+# ----------------------------------------------------------------------------- the training step
+VNN_PARTS = (("encoder", "VN_DGCNN"), ("pose_predictor", "Ori_Regressor"))
+"""The release ``VNNModel``'s trained submodules: attribute (state-dict prefix) and class."""
+
+
+def from_release_vnn(state_dict):
+    """``(params, stats)`` of a release ``VNNModel`` (``regressor='original'``) from its state
+    dict: ``{"encoder": <VN_DGCNN tree>, "pose_predictor": <Ori_Regressor tree>}`` each, the
+    trees of :func:`from_release`."""
+    params, stats = {}, {}
+    for attr, cls in VNN_PARTS:
+        params[attr], stats[attr] = from_release(state_dict, cls, prefix=attr + ".")
+    return params, stats
+
+
+def to_release_vnn(params, stats):
+    """The inverse of :func:`from_release_vnn`: a ``VNNModel`` state dict ``{name: array}``."""
+    out = {}
+    for attr, cls in VNN_PARTS:
+        out.update(to_release(params[attr], stats[attr], cls, prefix=attr + "."))
+    return out
+
+
+def vnn_loss(params, stats, pts_BxPxNx3, valid_BxP, R_gt_BxPx3x3, t_gt_BxPx3, k, train=True, rot_loss="geo"):
+    """The release's training loss of a batch of objects -> ``(total, (rot [B], trans [B], new_stats))``.
+
+    As ``VNNModel._loss_function`` and ``BaseModel.loss_function`` compose it: VN_DGCNN
+    (``n_knn = k``) on every valid part, Ori_Regressor on its ``F`` (the pose does not read
+    the correlation), :func:`release_rotation`, the per-object means of :func:`pose_losses`,
+    both weighted 1 (``rot_loss_w``, ``trans_loss_w``), and the mean over objects. Padded
+    parts (``valid = False``) are computed and kept out of the batch statistics and the loss,
+    as the release leaves them out of its batch. ``params``/``stats`` from :func:`from_release_vnn`.
+    """
+    B, P, N, _ = pts_BxPxNx3.shape
+    mask = valid_BxP.reshape(B * P).astype(bool)
+    F, _, _, s_enc = vn_dgcnn_apply(params["encoder"], stats["encoder"], pts_BxPxNx3.reshape(B * P, N, 3), k, train,
+                                    mask)
+    r6, t, s_pose = ori_regressor_apply(params["pose_predictor"], stats["pose_predictor"], F, train, mask)
+    R = release_rotation(r6).reshape(B, P, 3, 3)
+    rot, trans, total = pose_losses(R, t.reshape(B, P, 3), R_gt_BxPx3x3, t_gt_BxPx3, valid_BxP, rot_loss)
+    return total, (rot, trans, {"encoder": s_enc, "pose_predictor": s_pose})
+
+
+def vnn_train_step(optimizer, k, rot_loss="geo"):
+    """One training step of the release's model, as a pure function (jit it):
+    ``step(params, stats, opt_state, batch) -> (params, stats, opt_state, (loss, rot, trans))``.
+
+    ``batch = (points [B, P, N, 3], valid [B, P], R_gt [B, P, 3, 3], t_gt [B, P, 3])``; ``loss``
+    is the loss of the weights the step starts from (what the release logs as ``train/loss``),
+    and the running statistics come from the same forward pass. ``optimizer`` is an optax
+    transformation over ``params`` (the running statistics are not trained), e.g.
+    ``optax.adam(1e-3)``, the release's ``torch.optim.Adam(lr=1e-3)``."""
+    def step(params, stats, opt_state, batch):
+        grad_fn = jax.value_and_grad(vnn_loss, has_aux=True)
+        (loss, (rot, trans, new_stats)), grads = grad_fn(params, stats, *batch, k, True, rot_loss)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), new_stats, opt_state, (loss, rot, trans)
+    return step
