@@ -55,6 +55,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import jax_assembly as ja
+from jax_assembly.model import moves_network_poses
 from jax_assembly import geometry, graph
 from jax_assembly.pretrained import pretrained_path
 from jax_assembly.testing import FLOAT32_EPS as EPS, float32_atol
@@ -93,11 +94,6 @@ def _relative_gap(pts):
     c = pts.astype(np.float64) - pts.astype(np.float64).mean(-2, keepdims=True)
     w = np.linalg.eigvalsh(np.einsum("...ni,...nj->...ij", c, c) / c.shape[-2])
     return np.min(np.diff(w, axis=-1), axis=-1) / np.maximum(w[..., -1], 1e-30)
-
-
-def _solves(config) -> bool:
-    """Whether ``ja.assemble`` moves the network's poses further (geometric solve, object stage)."""
-    return bool(config.model.refine_iters or config.model.object_pose)
 
 
 def _network_poses(params, pts, mask, config):
@@ -146,7 +142,7 @@ def _check(name, what, params, config, pts, mask, seed, final=slice(None)):
     to the tolerance."""
     from jax_assembly.metrics import PA_THRESHOLD
     Q, moved = _move_every_part(pts, seed)
-    solves = _solves(config)
+    solves = moves_network_poses(config)
     rot, pt, assembled, assembled_moved = _errors(params, config, pts, mask, Q, moved,
                                                   _network_poses if solves else ja.assemble)
     k = config.model.k

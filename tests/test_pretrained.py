@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jax_assembly as ja
+from jax_assembly.model import moves_network_poses
 from jax_assembly.pretrained import available, pretrained_path, reference_input
 from jax_assembly.testing import float32_atol
 
@@ -38,7 +39,7 @@ def test_checkpoint_loads_and_matches_reference(name):
     np.testing.assert_array_equal(pts, ref["points"])
     out = reference_outputs(params, config, pts, mask)
     _assert_same_outputs((out["net_rot"], out["net_trans"]), (ref["net_rot"], ref["net_trans"]), pts, mask)
-    if _solves(config):
+    if moves_network_poses(config):
         cd = _part_chamfers(pts, (out["rot"], out["trans"]), (ref["rot"], ref["trans"]))
         assert np.all(cd[mask] < PA_THRESHOLD), f"{name}: per-part chamfer to the stored assembly {cd[mask]}"
     else:
@@ -91,11 +92,6 @@ def test_checkpoint_dirs_resolve_from_shipped_names():
     assert resolve_checkpoint_dir("mating") == os.path.abspath(pretrained_path("mating"))
     with pytest.raises(FileNotFoundError, match="shipped: "):
         resolve_checkpoint_dir("no-such-checkpoint")
-
-
-def _solves(config) -> bool:
-    """Whether ``ja.assemble`` moves the network's poses further (geometric solve, object stage)."""
-    return bool(config.model.refine_iters or config.model.object_pose)
 
 
 def _part_chamfers(pts_PxNx3, poses, other_poses):

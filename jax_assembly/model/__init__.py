@@ -2,5 +2,5 @@
 pose head, geometric solve, object stage; see :mod:`jax_assembly.model.core`)."""
 from .core import (assemble, centre_parts, count_params, decode, discriminate, encode, encode_parts,  # noqa: F401
                    encode_whole, forward, init_params, model_config, object_pose, object_stage_config, pose, solve,
-                   solve_settings)
+                   solve_settings, moves_network_poses)
 from .correlation import correlate, dense_G  # noqa: F401

@@ -27,7 +27,7 @@ from .encoder import encode_part, encoder_apply, encoder_init
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
 from .refine import refine_poses
 
-__all__ = ["model_config", "object_stage_config", "init_params", "forward", "centre_parts", "encode", "pose", "solve",
+__all__ = ["model_config", "object_stage_config", "init_params", "forward", "centre_parts", "encode", "pose", "solve", "moves_network_poses",
            "solve_settings", "object_pose", "assemble", "decode", "encode_whole", "discriminate", "count_params",
            "validate_inputs"]
 
@@ -226,6 +226,14 @@ def solve_settings(config) -> dict:
     :func:`~jax_assembly.model.refine.refine_poses` (``refine_iters`` -> ``iters``, ...)."""
     cfg = model_config(config)
     return {name[len("refine_"):]: getattr(cfg, name) for name in MODEL_SECTIONS["solve"]}
+
+
+def moves_network_poses(config) -> bool:
+    """Whether inference moves the network's poses further: the geometric solve
+    (``model.refine_iters``) or the object stage (``model.object_pose``). Their discrete choices
+    may flip under a rounding, so tests hold such poses to the part-accuracy threshold."""
+    cfg = model_config(config)
+    return bool(cfg.refine_iters or cfg.object_pose)
 
 
 def solve(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, config):
