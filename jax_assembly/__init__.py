@@ -19,7 +19,7 @@ from .presets import default_config  # noqa: F401
 __version__ = "0.1.0"
 
 _SUBMODULES = ("batch", "batch_norm", "data", "geometry", "graph", "losses", "metrics", "model", "ops", "plots", "presets",
-               "release", "render", "testing", "train", "vn", "pretrained")
+               "release", "render", "solve", "testing", "train", "vn", "pretrained")
 _TOOLS = ("bench", "cli")  # command-line tools: importable, not part of the public API
 _FUNCTIONS = {
     "assemble": "model", "init_params": "model", "forward": "model",
@@ -31,7 +31,7 @@ __all__ = ["Config", "DataConfig", "LossConfig", "ModelConfig", "TrainConfig", "
 
 if TYPE_CHECKING:  # what the lazy loader below provides, spelled out for type checkers and IDEs
     from . import (batch, batch_norm, data, geometry, graph, losses, metrics, model, ops, plots,  # noqa: F401
-                   presets, pretrained, release, render, testing, train, vn)
+                   presets, pretrained, release, render, solve, testing, train, vn)
     from ._jit import compiler_options  # noqa: F401
     from .model import assemble, forward, init_params  # noqa: F401
     from .train.checkpoint import load_checkpoint  # noqa: F401

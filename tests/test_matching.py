@@ -1,4 +1,4 @@
-"""Assembling pieces from point matches (jax_assembly.model.matching): hand-computed matches and
+"""Assembling pieces from point matches (jax_assembly.solve.pipeline): hand-computed matches and
 consensus, Kabsch against scipy, RANSAC under outliers, the global solve from exact and from
 corrupted pairwise poses, and the pipeline's contract on a synthetic fracture (padding ignored,
 every piece's pose equivariant to a uniformly random rotation of its input)."""
@@ -12,8 +12,8 @@ from scipy.spatial.transform import Rotation
 
 from jax_assembly import geometry as g
 from jax_assembly import metrics
-from jax_assembly.model import matching as mt
-from jax_assembly.model.refine import rigid_fit
+from jax_assembly.solve import pipeline as mt
+from jax_assembly.solve.icp import rigid_fit
 from jax_assembly.testing import float32_atol
 
 EPS, TOL = 0.1, 0.12   # the layout below samples volumes at ~0.08 spacing: a match is within 0.1

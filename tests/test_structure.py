@@ -85,6 +85,7 @@ def test_no_import_cycle(graph):
     ("jax_assembly.data", ("jax_assembly.model", "jax_assembly.train", "jax_assembly.losses")),
     ("jax_assembly.vn", ("jax_assembly.model", "jax_assembly.graph")),
     ("jax_assembly.config", ("jax_assembly.presets",)),
+    ("jax_assembly.solve", ("jax_assembly.model", "jax_assembly.train", "jax_assembly.losses", "jax_assembly.data")),
 ])
 def test_layers_import_downwards(graph, module, forbidden):
     owned = [m for m in graph if m == module or m.startswith(module + ".")]

@@ -5,7 +5,7 @@ One pipeline of stages, each a function that reads its own section of the model 
 
     encode       encoder (+ contact head)   parts -> F_i, inv_i (, contact logits)   .encoder
     pose         pose head                  F -> H_i -> R_i, t_i (the network's)     .correlation, .heads
-    solve        geometric solve            R, t finished on the contact points      .refine (inference)
+    solve        geometric solve            R, t finished on the contact points      solve.icp (inference)
     object_pose  object stage               the assembly moved as one                (inference)
 
 The paper's architecture and the CPU recipe are two encoder / pose-head choices of the same
@@ -25,7 +25,7 @@ from ..config import MODEL_SECTIONS, Config, ModelConfig
 from .correlation import correlate, g_proj_init
 from .encoder import encode_part, encoder_apply, encoder_init
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
-from .refine import refine_poses
+from ..solve.icp import refine_poses
 
 __all__ = ["model_config", "object_stage_config", "init_params", "forward", "centre_parts", "encode", "pose", "solve", "moves_network_poses",
            "solve_settings", "object_pose", "assemble", "decode", "encode_whole", "discriminate", "count_params",
@@ -223,7 +223,7 @@ def pose(gen, F_BxPxfx3, inv_BxPxfx3, centroid_BxPx3, mask_BxP, cfg):
 
 def solve_settings(config) -> dict:
     """The geometric solve's section (``model.refine_*``) as the keywords of
-    :func:`~jax_assembly.model.refine.refine_poses` (``refine_iters`` -> ``iters``, ...)."""
+    :func:`~jax_assembly.solve.icp.refine_poses` (``refine_iters`` -> ``iters``, ...)."""
     cfg = model_config(config)
     return {name[len("refine_"):]: getattr(cfg, name) for name in MODEL_SECTIONS["solve"]}
 
@@ -239,7 +239,7 @@ def moves_network_poses(config) -> bool:
 def solve(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, config):
     """The geometric solve (section ``solve``; inference only): the network's poses finished on
     the parts' predicted contact points, by ICP, the search over start rotations or the greedy
-    pairwise assembly (:func:`~jax_assembly.model.refine.refine_poses`) -> ``(rot, trans)``."""
+    pairwise assembly (:func:`~jax_assembly.solve.icp.refine_poses`) -> ``(rot, trans)``."""
     return refine_poses(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, **solve_settings(config))
 
 

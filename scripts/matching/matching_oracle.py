@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""What assembling from point matches can do, given the matches (jax_assembly.model.matching):
+"""What assembling from point matches can do, given the matches (jax_assembly.solve.pipeline):
 every sample of the fracture benchmark's split gets its ground-truth matches
 (``matching.true_matches``: the points of a piece within ``--eps`` of another piece in the
 assembled frame, each with its nearest point there), optionally only ``count`` of them per ordered
@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from common import write_json  # noqa: E402  (scripts/common.py)
 from jax_assembly import geometry as g
 from jax_assembly import metrics, presets
-from jax_assembly.model import matching as mt
+from jax_assembly.solve import pipeline as mt
 from jax_assembly.train.data import ensure_benchmark, open_split
 
 

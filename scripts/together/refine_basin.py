@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""How far the contact refinement (jax_assembly.model.refine) brings a part back when the
+"""How far the contact refinement (jax_assembly.solve.icp) brings a part back when the
 contact points are the true ones: on every sample of a mating folder, the non-anchor part is
 turned by D degrees about a uniformly random axis through its assembled centroid (and shifted by
 0.03 per axis), the true contact points (losses.contact_labels, radius 0.04) serve as logits, and
@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from jax_assembly import geometry as g
 from jax_assembly import losses, metrics
 from jax_assembly.data import open_dataset
-from jax_assembly.model.refine import refine_poses
+from jax_assembly.solve.icp import refine_poses
 
 
 def main():

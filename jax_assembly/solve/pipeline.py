@@ -8,11 +8,11 @@ pipeline (no learning). Three stages, each a pure function of one sample (``[P, 
    ``eps`` of a point of j in the assembled frame, each with its nearest point of j); a learned
    matcher is to produce the same structure.
 2. **Pairwise poses** (:func:`pair_hypotheses`): for every pair, RANSAC over triplets of its
-   matches (``hypotheses`` draws from ``jax.random``, weighted Kabsch :func:`~.refine.rigid_fit` on
+   matches (``hypotheses`` draws from ``jax.random``, weighted Kabsch :func:`~.icp.rigid_fit` on
    each), every draw re-fitted on its inliers, scored by its matches' truncated-quadratic inlier
    weight (MSAC), and the ``keep`` best distinct ones kept (non-maximum suppression), optionally
    scored down by the share of outer surface that ends on the other piece (``overlap``, the
-   penalty of :mod:`.refine`'s greedy assembly) and the best one finished by :mod:`.refine`'s ICP
+   penalty of :mod:`.icp`'s greedy assembly) and the best one finished by :mod:`.icp`'s ICP
    (``icp_iters``).
 3. **Global solve** (:func:`global_solve`): every hypothesis is first weighted by the triangles
    that confirm it (:func:`cycle_support`: through how many third pieces k the motions of (i, k)
@@ -50,7 +50,7 @@ import numpy as np
 
 from .. import geometry as g
 from .._jit import jit
-from .refine import BODY, OVERLAP_SCALE, refine_poses, rigid_fit
+from .icp import BODY, OVERLAP_SCALE, refine_poses, rigid_fit
 
 __all__ = ["EPS", "TOL", "CYCLE_TOL", "SIGMA_START", "MIN_SCORE", "Matches", "Hypotheses", "Assembly",
            "true_matches", "corrupt_matches", "spurious_matches", "ransac_pose", "pair_hypotheses",
@@ -220,7 +220,7 @@ def ransac_pose(src_Kx3, dst_Kx3, w_K, key, probe_Mx3=None, hypotheses: int = 12
                 keep: int = 4, refit: int = 3):
     """Robust rigid motion from ``K`` weighted matches ``src -> dst``: ``hypotheses`` triplets drawn
     with ``key`` in proportion to the weights (without repetition within a triplet), each fitted by
-    Kabsch (:func:`~.refine.rigid_fit`) and scored by the MSAC weight ``sum w max(0, 1 - r^2 /
+    Kabsch (:func:`~.icp.rigid_fit`) and scored by the MSAC weight ``sum w max(0, 1 - r^2 /
     tol^2)`` of the residuals ``r``; the ``keep`` best that move ``probe`` (default: ``src``) by more
     than ``tol`` (RMS) from every better one are kept (non-maximum suppression; a slot left empty
     when fewer exist scores 0), each re-fitted ``refit`` times by weighted Kabsch on its matches
@@ -336,8 +336,8 @@ def pair_hypotheses(points_PxNx3, mask_P, matches: Matches, key, hypotheses: int
     inverses for ``(j, i)`` (:func:`symmetric_hypotheses`). ``overlap > 0`` multiplies every kept
     hypothesis's score by ``1 - overlap * share``, with ``share`` the mean share of both pieces'
     outer points (those in no match) that end on the other piece (refine's penalty,
-    :data:`~.refine.OVERLAP_SCALE`), and re-sorts. ``icp_iters > 0`` finishes each pair's best
-    hypothesis with ``icp_iters`` rounds of :func:`~.refine.refine_poses`' soft ICP between the two
+    :data:`~.icp.OVERLAP_SCALE`), and re-sorts. ``icp_iters > 0`` finishes each pair's best
+    hypothesis with ``icp_iters`` rounds of :func:`~.icp.refine_poses`' soft ICP between the two
     pieces' matched points (those of the pair's matches as contact points, ``icp_fraction`` of the
     points as its contact sets); the finished motion replaces the best where it scores at least as
     well. Pairs with a padded piece score 0."""
@@ -363,7 +363,7 @@ def pair_hypotheses(points_PxNx3, mask_P, matches: Matches, key, hypotheses: int
 
 
 def _finish_best(points_PxNx3, matches, w, iu, ju, R, t, score, inl, src, dst, wu, tol, iters, fraction):
-    """Every pair's best hypothesis after :func:`~.refine.refine_poses`' ICP between the pair (i
+    """Every pair's best hypothesis after :func:`~.icp.refine_poses`' ICP between the pair (i
     moved by it, j at the identity; contact logits +4 on the pair's matched points, -4 elsewhere)."""
     P, N, _ = points_PxNx3.shape
     U = iu.shape[0]
@@ -583,7 +583,7 @@ def assemble(points_PxNx3, mask_P, matches: Matches, key, hypotheses: int = 128,
              solve_iters: int = 8, cycle_tol: float = CYCLE_TOL, cycles: bool = True, final_icp: int = 0,
              final_fraction: float = 0.2):
     """Matches -> :func:`pair_hypotheses` -> :func:`global_solve`, for one sample; ``final_icp > 0``
-    then runs that many rounds of :func:`~.refine.refine_poses`' joint ICP on the placed pieces (the
+    then runs that many rounds of :func:`~.icp.refine_poses`' joint ICP on the placed pieces (the
     anchor fixed; contact logits +4 on the points in a match, ``final_fraction`` of every piece's
     points as its contact set). Returns ``(Assembly, Hypotheses)``."""
     P, N, _ = points_PxNx3.shape
