@@ -62,7 +62,7 @@ class ModelConfig:
     contact_mlp: int = 0             # 0 = a linear map of each point's feature; >0 = an MLP of this width on the
                                      # point's feature next to the part's pooled feature
 
-    # -- geometric solve (jax_assembly.model.refine; inference only, needs contact_head): the network's
+    # -- geometric solve (jax_assembly.solve.icp; inference only, needs contact_head): the network's
     #    poses finished on the parts' predicted contact points
     refine_iters: int = 0            # rounds of soft-match ICP between the parts' contact points; 0 = off
     refine_fraction: float = 0.15    # the fraction of a part's points (top contact logits) it aligns

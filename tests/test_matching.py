@@ -1,4 +1,4 @@
-"""Assembling pieces from point matches (jax_assembly.solve.pipeline): hand-computed matches and
+"""Assembling pieces from point matches (jax_assembly.solve): hand-computed matches and
 consensus, Kabsch against scipy, RANSAC under outliers, the global solve from exact and from
 corrupted pairwise poses, and the pipeline's contract on a synthetic fracture (padding ignored,
 every piece's pose equivariant to a uniformly random rotation of its input)."""
@@ -12,8 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from jax_assembly import geometry as g
 from jax_assembly import metrics
-from jax_assembly.solve import pipeline as mt
-from jax_assembly.solve.icp import rigid_fit
+from jax_assembly import solve
 from jax_assembly.testing import float32_atol
 
 EPS, TOL = 0.1, 0.12   # the layout below samples volumes at ~0.08 spacing: a match is within 0.1
@@ -56,17 +55,17 @@ def _pad(pts, mask, rot, trans, extra, junk=0.0):
 
 @functools.lru_cache(maxsize=None)
 def _assemble():
-    fn = functools.partial(mt.assemble, hypotheses=64, tol=TOL, keep=3)
+    fn = functools.partial(solve.assemble, hypotheses=64, tol=TOL, keep=3)
     return jax.jit(lambda p, m, mm, k: fn(p, m, mm, k)[0])
 
 
-_ransac = jax.jit(functools.partial(mt.ransac_pose, hypotheses=128, keep=3))
-_solve = jax.jit(mt.global_solve)
+_ransac = jax.jit(functools.partial(solve.ransac_pose, hypotheses=128, keep=3))
+_solve = jax.jit(solve.global_solve)
 
 
 @functools.lru_cache(maxsize=None)
 def _true_fn(eps):
-    return jax.jit(functools.partial(mt.true_matches, eps=eps))
+    return jax.jit(functools.partial(solve.true_matches, eps=eps))
 
 
 def _true(pts, mask, rot, trans, eps=EPS):
@@ -97,7 +96,7 @@ def test_true_matches_by_hand():
     0's point at 1 meets 1's point at 1.02, the rest meets nothing."""
     a = jnp.array([[0.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0]])
     b = jnp.array([[0.01, 0, 0], [3.0, 0, 0], [1.02, 0, 0]])
-    m = mt.true_matches(jnp.stack([a, b]), jnp.ones(2, bool), jnp.broadcast_to(jnp.eye(3), (2, 3, 3)),
+    m = solve.true_matches(jnp.stack([a, b]), jnp.ones(2, bool), jnp.broadcast_to(jnp.eye(3), (2, 3, 3)),
                         jnp.zeros((2, 3)), eps=0.05)
     np.testing.assert_array_equal(np.asarray(m.weight), [[[0, 0, 0], [1, 1, 0]], [[1, 0, 1], [0, 0, 0]]])
     np.testing.assert_array_equal(np.asarray(m.dst)[0, 1, :2], [0, 2])
@@ -124,7 +123,7 @@ def test_true_matches_are_symmetric_pose_invariant_and_ignore_padding():
     assert not np.asarray(m3.weight)[5].any() and not np.asarray(m3.weight)[:, 5].any()
     np.testing.assert_array_equal(np.asarray(m3.weight)[:5, :5], np.asarray(m.weight))
     # a budget of 6 matches per pair: 6 true ones where the pair has that many
-    m4 = jax.jit(functools.partial(mt.true_matches, eps=EPS, count=6))(pts, mask, rot, trans, key=jax.random.PRNGKey(0))
+    m4 = jax.jit(functools.partial(solve.true_matches, eps=EPS, count=6))(pts, mask, rot, trans, key=jax.random.PRNGKey(0))
     kept = np.asarray(m4.weight).sum(-1)
     np.testing.assert_array_equal(kept, np.minimum(w.sum(-1), 6))
     ok = np.asarray(m4.weight) > 0
@@ -141,13 +140,13 @@ def test_corrupted_and_spurious_matches():
     mask = jnp.array([True, True, True, False])
     m = _true(pts, mask, jnp.broadcast_to(jnp.eye(3), (4, 3, 3)), jnp.zeros((4, 3)), eps=0.05)
     np.testing.assert_array_equal(np.asarray(m.weight).sum(-1), [[0, 4, 0, 0], [4, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]])
-    c = jax.jit(mt.corrupt_matches, static_argnums=(1, 2))(m, 1.0, 4, jax.random.PRNGKey(0))
+    c = jax.jit(solve.corrupt_matches, static_argnums=(1, 2))(m, 1.0, 4, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(np.asarray(c.weight), np.asarray(m.weight))
     np.testing.assert_array_equal(np.asarray(c.src), np.asarray(m.src))
     assert (np.asarray(c.dst)[0, 1] != np.asarray(m.dst)[0, 1]).any()        # 4 draws of 4 points
     np.testing.assert_array_equal(np.asarray(c.dst)[0, 2], np.asarray(m.dst)[0, 2])
     for consistent in (False, True):
-        sp = jax.jit(mt.spurious_matches, static_argnums=(3, 5))(m, pts, mask, 2, jax.random.PRNGKey(1), consistent)
+        sp = jax.jit(solve.spurious_matches, static_argnums=(3, 5))(m, pts, mask, 2, jax.random.PRNGKey(1), consistent)
         np.testing.assert_array_equal(np.asarray(sp.weight).sum(-1),
                                       [[0, 4, 2, 0], [4, 0, 2, 0], [2, 2, 0, 0], [0, 0, 0, 0]])
         np.testing.assert_array_equal(np.asarray(sp.weight)[:2, :2], np.asarray(m.weight)[:2, :2])
@@ -160,7 +159,7 @@ def test_corrupted_and_spurious_matches():
 
 
 def test_kabsch_recovers_a_haar_random_motion_and_matches_scipy():
-    """The re-fit inside the RANSAC (refine.rigid_fit) on exact matches recovers a Haar-random
+    """The re-fit inside the RANSAC (solve.rigid_fit) on exact matches recovers a Haar-random
     motion; on noisy weighted matches it is scipy's weighted ``align_vectors`` of the centred sets."""
     rng = np.random.default_rng(0)
     Qs = np.asarray(g.random_rotation(jax.random.PRNGKey(0), (4,)))
@@ -174,7 +173,7 @@ def test_kabsch_recovers_a_haar_random_motion_and_matches_scipy():
         assert float(inl[0]) == 80 and float(score[0]) == pytest.approx(80, abs=1e-3)
         w = rng.uniform(0.2, 1.0, 80)
         noisy = dst + 0.03 * rng.normal(size=dst.shape)
-        R, tt = rigid_fit(jnp.asarray(src), jnp.asarray(noisy, jnp.float32), jnp.asarray(w, jnp.float32))
+        R, tt = solve.rigid_fit(jnp.asarray(src), jnp.asarray(noisy, jnp.float32), jnp.asarray(w, jnp.float32))
         cs, cd = np.average(src, 0, weights=w), np.average(noisy, 0, weights=w)
         ref, _ = Rotation.align_vectors(noisy - cd, src - cs, weights=w)
         np.testing.assert_allclose(np.asarray(R), ref.as_matrix(), atol=1e-4)
@@ -223,12 +222,12 @@ def _exact_hypotheses(rot, trans, score, keep=2, seed=0):
     """Every pair's true relative motion as hypothesis 0 (with ``score``), a random wrong one as
     hypothesis 1 (score 1/4 of it)."""
     P = rot.shape[0]
-    Rr, tr = mt.relative_from_global(rot, trans)
+    Rr, tr = solve.relative_from_global(rot, trans)
     wrong = g.random_rotation(jax.random.PRNGKey(seed), (P, P))
     R = jnp.stack([Rr, wrong], 2)[:, :, :keep]
     t = jnp.stack([tr, tr + 0.3], 2)[:, :, :keep]
     s = jnp.stack([score, 0.25 * score], 2)[:, :, :keep]
-    return mt.symmetric_hypotheses(R, t, s)
+    return solve.symmetric_hypotheses(R, t, s)
 
 
 def test_global_solve_recovers_every_pose_from_exact_pairs():
@@ -257,7 +256,7 @@ def test_global_solve_outvotes_one_corrupted_pair():
     Rw = g.random_rotation(jax.random.PRNGKey(4))
     R = h.rot.at[up, lo, 0].set(Rw @ h.rot[up, lo, 0])
     t = h.trans.at[up, lo, 0].add(jnp.array([0.2, -0.1, 0.3]))
-    h = mt.symmetric_hypotheses(R, t, h.score)
+    h = solve.symmetric_hypotheses(R, t, h.score)
     naive = _solve(pts, mask, h, cycles=jnp.asarray(False))
     assert int(naive.parent[other]) == anchor
     assert _anchored_error(naive, rot, trans, pts, mask) > 0.1
@@ -332,5 +331,5 @@ def test_equivariance_to_a_uniformly_random_rotation_of_one_input():
     moved = pts.at[anchor].set(pts[anchor] @ Q.T + 0.3)
     A = g.apply_pose(sol.rot, sol.trans, pts).reshape(-1, 3)
     B = g.apply_pose(out.rot, out.trans, moved).reshape(-1, 3)
-    U, u = rigid_fit(A, B, jnp.ones(A.shape[0]))
+    U, u = solve.rigid_fit(A, B, jnp.ones(A.shape[0]))
     np.testing.assert_allclose(np.asarray(A @ U.T + u), np.asarray(B), atol=atol)

@@ -15,7 +15,7 @@ from jax_assembly import geometry as g
 from jax_assembly import losses, metrics
 from jax_assembly.config import ModelConfig
 from jax_assembly.model import forward
-from jax_assembly.solve.icp import refine_poses, rigid_fit, start_rotations
+from jax_assembly.solve import refine_poses, rigid_fit, start_rotations
 
 
 def test_rigid_fit_recovers_a_random_motion_and_matches_scipy():

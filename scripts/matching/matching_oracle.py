@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""What assembling from point matches can do, given the matches (jax_assembly.solve.pipeline):
+"""What assembling from point matches can do, given the matches (jax_assembly.solve):
 every sample of the fracture benchmark's split gets its ground-truth matches
 (``matching.true_matches``: the points of a piece within ``--eps`` of another piece in the
 assembled frame, each with its nearest point there), optionally only ``count`` of them per ordered
@@ -36,18 +36,18 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from common import write_json  # noqa: E402  (scripts/common.py)
 from jax_assembly import geometry as g
 from jax_assembly import metrics, presets
-from jax_assembly.solve import pipeline as mt
+from jax_assembly import solve
 from jax_assembly.train.data import ensure_benchmark, open_split
 
 
 @functools.lru_cache(maxsize=None)
 def _true(eps, count):
-    return jax.jit(jax.vmap(lambda p, m, r, t, k: mt.true_matches(p, m, r, t, eps=eps, count=count, key=k)))
+    return jax.jit(jax.vmap(lambda p, m, r, t, k: solve.true_matches(p, m, r, t, eps=eps, count=count, key=k)))
 
 
 @functools.lru_cache(maxsize=None)
 def _spurious(count, consistent):
-    return jax.jit(jax.vmap(lambda mm, pp, mk, k: mt.spurious_matches(mm, pp, mk, count, k, consistent)))
+    return jax.jit(jax.vmap(lambda mm, pp, mk, k: solve.spurious_matches(mm, pp, mk, count, k, consistent)))
 
 
 def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious, consistent=False):
@@ -56,7 +56,7 @@ def make_matches(points, mask, rot, trans, key, eps, count, outliers, spurious, 
     k1, k2, k3 = jax.random.split(key, 3)
     m = _true(eps, count)(points, mask, rot, trans, jax.random.split(k1, B))
     if outliers > 0:
-        m = jax.vmap(lambda mm, k: mt.corrupt_matches(mm, outliers, N, k))(m, jax.random.split(k2, B))
+        m = jax.vmap(lambda mm, k: solve.corrupt_matches(mm, outliers, N, k))(m, jax.random.split(k2, B))
     if spurious > 0:
         m = _spurious(spurious, consistent)(m, points, mask, jax.random.split(k3, B))
     return m
@@ -92,13 +92,13 @@ def run_row(ds, n, args, count, outliers, spurious):
         touch = np.asarray(jnp.sum(truth.weight, -1) + jnp.swapaxes(jnp.sum(truth.weight, -1), 1, 2))  # B x P x P
         m = make_matches(pts, mask, R, t, kb, args.eps, count, outliers, spurious, args.consistent)
         t0 = time.perf_counter()
-        sol, hyps = mt.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
+        sol, hyps = solve.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
         jax.block_until_ready(sol.rot)
         dt = time.perf_counter() - t0
         if bi == 0:   # the first call compiles: time it again
             compile_s = dt
             t0 = time.perf_counter()
-            sol, hyps = mt.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
+            sol, hyps = solve.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
             jax.block_until_ready(sol.rot)
             dt = time.perf_counter() - t0
         seconds += dt
@@ -175,7 +175,7 @@ def main():
     p.add_argument("--every", type=int, default=1, help="take every k-th sample of the split")
     p.add_argument("--start", type=int, default=0, help="the first sample")
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--eps", type=float, default=mt.EPS, help="radius of a true match")
+    p.add_argument("--eps", type=float, default=solve.EPS, help="radius of a true match")
     p.add_argument("--counts", type=int, nargs="+", default=[0], help="matches kept per ordered pair (0: all)")
     p.add_argument("--outliers", type=float, nargs="+", default=[0.0], help="fractions of matches made random")
     p.add_argument("--spurious", type=int, nargs="+", default=[0],
@@ -183,12 +183,12 @@ def main():
     p.add_argument("--consistent", action="store_true",
                    help="the spurious matches lay a patch of one piece rigidly on the other (not random points)")
     p.add_argument("--hypotheses", type=int, default=128)
-    p.add_argument("--tol", type=float, default=mt.TOL)
+    p.add_argument("--tol", type=float, default=solve.TOL)
     p.add_argument("--keep", type=int, default=4)
     p.add_argument("--overlap", type=float, default=0.0)
     p.add_argument("--icp", type=int, default=0, help="ICP rounds finishing each pair's best hypothesis")
     p.add_argument("--final-icp", type=int, default=0, help="joint ICP rounds after the global solve")
-    p.add_argument("--min-score", type=float, default=mt.MIN_SCORE)
+    p.add_argument("--min-score", type=float, default=solve.MIN_SCORE)
     p.add_argument("--solve-iters", type=int, default=8)
     p.add_argument("--no-cycles", action="store_true", help="no triangle weighting in the global solve")
     p.add_argument("--min-touch", type=int, default=6,

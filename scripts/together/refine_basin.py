@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from jax_assembly import geometry as g
 from jax_assembly import losses, metrics
 from jax_assembly.data import open_dataset
-from jax_assembly.solve.icp import refine_poses
+from jax_assembly.solve import refine_poses
 
 
 def main():

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from jax_assembly.solve.icp import refine_poses
+from jax_assembly.solve import refine_poses
 
 
 def main():
