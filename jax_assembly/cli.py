@@ -66,6 +66,10 @@ def _portable(path):
     return full if rel.startswith(os.pardir) else rel
 
 
+def _warn(msg: str):
+    print(f"warning: {msg}", file=sys.stderr)
+
+
 def _die(msg: str):
     print(f"error: {msg}", file=sys.stderr)
     raise SystemExit(2)
@@ -222,15 +226,16 @@ def assemble_main(argv=None):
                    help="instead of a folder: held-out test sample I (default 0; 2 per category are stored) of the "
                    "shipped checkpoint NAME (mating or fracture), written first as point files to "
                    "example_NAME_I/ (or --out's folder + '_input'), then assembled with that checkpoint")
-    p.add_argument("--checkpoint", help="run directory, checkpoint directory or shipped name "
-                   "(default: 'mating' for two fragments, else 'fracture')")
+    p.add_argument("--checkpoint", help="run directory, checkpoint directory or shipped name (default: the best "
+                   "shipped one for the number of fragments: 'mating_object' for two, 'fracture' for 3..8)")
     p.add_argument("--out", help="output folder (default: <fragments>_assembled)")
     p.add_argument("--seed", type=int, default=0, help="surface-sampling seed")
     p.add_argument("--no-picture", action="store_true", help="skip the before/after PNG")
     args = p.parse_args(argv)
     if (args.fragments is None) == (args.example is None):
         p.error("give a folder of fragments or --example NAME[:I], not both")
-    from .fragments import AssemblyInputError, assemble_fragments, load_fragment_set, write_outputs
+    from .fragments import (AssemblyInputError, assemble_fragments, load_fragment_set, more_parts_hint,
+                            small_fragment_warnings, write_outputs)
     if args.example:
         try:
             args.fragments, name = write_example(args.example, args.out)
@@ -241,13 +246,14 @@ def assemble_main(argv=None):
         fset = load_fragment_set(args.fragments)
     except AssemblyInputError as e:
         _die(str(e))
+    for msg in small_fragment_warnings(fset):
+        _warn(msg)
     setup_runtime()
-    from .pretrained import available
+    from .pretrained import best_for
     from .train import load_checkpoint
-    name = args.checkpoint
+    name = args.checkpoint or best_for(len(fset.fragments))
     if name is None:
-        shipped = available()
-        name = "mating" if len(fset.fragments) == 2 and "mating" in shipped else "fracture"
+        _die(f"{len(fset.fragments)} fragments: {more_parts_hint(len(fset.fragments))}")
     try:
         params, config = load_checkpoint(name)
     except FileNotFoundError as e:

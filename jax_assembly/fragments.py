@@ -20,7 +20,9 @@ import numpy as np
 
 from .geometry import apply_pose
 
-__all__ = ["AssemblyInputError", "FragmentSet", "SIZE_PER_RADIUS", "fragment_radius", "assembled_size",
+__all__ = ["AssemblyInputError", "FragmentSet", "SIZE_PER_RADIUS", "SMALL_SHARE", "fragment_radius", "assembled_size",
+           "fragment_measure", "small_fragments", "small_fragment_warnings", "more_parts_hint", "piece_scores",
+           "unplaced", "unplaced_warnings",
            "load_fragment_set", "assemble_fragments", "write_outputs"]
 
 SIZE_PER_RADIUS = 2.21
@@ -45,6 +47,89 @@ def assembled_size(fragments) -> float:
     depend on where the fragments lie or how they are turned."""
     r = np.array([fragment_radius(f) for f in fragments])
     return float(SIZE_PER_RADIUS * np.cbrt(np.sum(r ** 3)))
+
+
+SMALL_SHARE = 0.05
+"""A fragment is far smaller than the rest when its measure (:func:`fragment_measure`) is below
+this share of the median measure of the fragments of its kind (meshes, or point clouds)."""
+
+
+def fragment_measure(frag) -> float:
+    """How much of the object a fragment holds: a mesh's surface area (input units squared), a
+    point cloud's number of points (clouds of one object share a sampling density)."""
+    if frag.is_point_cloud:
+        return float(len(frag.verts))
+    v = np.asarray(frag.verts, np.float64)[np.asarray(frag.faces)]                      # F x 3 x 3
+    return float(0.5 * np.sum(np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=-1)))
+
+
+def small_fragments(fset, share: float = SMALL_SHARE) -> list:
+    """``[(name, ratio)]``: the fragments whose :func:`fragment_measure` is below ``share`` of the
+    median over the fragments of the same kind (meshes are compared with meshes by area, point
+    clouds with point clouds by point count; a kind with one fragment has nothing to compare),
+    with that ratio. A piece so small carries few of the model's points on its fracture surface and
+    may not be placed: ``bin/assemble`` warns, naming it."""
+    out = []
+    for cloud in (False, True):
+        idx = [i for i, f in enumerate(fset.fragments) if f.is_point_cloud == cloud]
+        if len(idx) < 2:
+            continue
+        m = np.array([fragment_measure(fset.fragments[i]) for i in idx])
+        med = float(np.median(m))
+        out += [(fset.names[i], float(v / med)) for i, v in zip(idx, m) if med > 0 and v < share * med]
+    return sorted(out, key=lambda x: fset.names.index(x[0]))
+
+
+def small_fragment_warnings(fset, share: float = SMALL_SHARE) -> list:
+    """One message per fragment of :func:`small_fragments`, naming it (``bin/assemble`` prints
+    them; the fragment is still assembled)."""
+    kind = {n: "point count" if f.is_point_cloud else "surface area" for n, f in zip(fset.names, fset.fragments)}
+    return [f"fragment {name} is far smaller than the rest ({100 * ratio:.1f} % of the median fragment's "
+            f"{kind[name]}, below {100 * share:g} %): few of the model's points fall on it, it may be misplaced"
+            for name, ratio in small_fragments(fset, share)]
+
+
+def more_parts_hint(num_parts: int) -> str:
+    """What takes ``num_parts`` fragments: the best shipped checkpoint that does
+    (:func:`jax_assembly.pretrained.best_for`), else the preset that trains for the fewest parts
+    at least that many (``bin/train --config NAME``), else the most that any preset takes."""
+    from . import presets
+    from .pretrained import available, best_for, parts_range
+
+    name = best_for(num_parts)
+    if name is not None:
+        lo, hi = parts_range(name)
+        return f"the shipped checkpoint {name!r} takes {hi if lo == hi else f'{lo}..{hi}'} parts (--checkpoint {name})"
+    most = max((parts_range(n)[1] for n in available()), default=0)
+    sizes = sorted((presets.get(n).data.max_parts, n) for n in presets.NAMES)
+    fit = [(m, n) for m, n in sizes if m >= num_parts]
+    if fit:
+        m, n = fit[0]
+        return (f"no shipped checkpoint takes more than {most}; the preset {n!r} (not shipped) trains for up to {m}: "
+                f"bin/train --config {n}, then --checkpoint runs/{n}")
+    m, n = sizes[-1]
+    return f"no shipped checkpoint (at most {most}) or preset (at most {m}, {n!r}) takes that many"
+
+
+def piece_scores(names, placed_P, score_P) -> dict:
+    """Per fragment (file name), whether the assembly placed it and its score, where the assembly
+    gives them (the matching pipeline's :class:`jax_assembly.solve.Assembly`: ``placed`` joined to
+    the anchor by accepted pairs, ``score`` the summed score of its accepted pairs): what
+    :func:`write_outputs` adds to poses.json."""
+    placed, score = np.asarray(placed_P, bool), np.asarray(score_P, np.float64)
+    return {n: {"placed": bool(placed[i]), "score": float(score[i])} for i, n in enumerate(names)}
+
+
+def unplaced(pieces: dict) -> list:
+    """The fragments of :func:`piece_scores` that the assembly did not place (it matched them to
+    no other fragment: they keep a pose that no accepted pair supports)."""
+    return [n for n, p in pieces.items() if not p["placed"]]
+
+
+def unplaced_warnings(pieces: dict) -> list:
+    """One message per fragment that :func:`unplaced` names: the rest are assembled without it."""
+    return [f"fragment {name} was not placed: it matched no other fragment (the rest are assembled; its score, "
+            f"{pieces[name]['score']:g}, is in poses.json)" for name in unplaced(pieces)]
 
 
 class AssemblyInputError(ValueError):
@@ -102,7 +187,7 @@ def assemble_fragments(params, config, fset: FragmentSet, seed: int = 0):
     P = len(fset.fragments)
     if P > max_parts:
         raise AssemblyInputError(f"{P} fragments, but this checkpoint ({config.name}) was trained for at most "
-                                 f"{max_parts} parts; use a checkpoint trained with more (e.g. fracture20)")
+                                 f"{max_parts} parts; {more_parts_hint(P)}")
     rng = np.random.default_rng(seed)
     n = config.data.num_points
     pts = np.zeros((max_parts, n, 3), np.float32)
@@ -121,9 +206,11 @@ def _posed(frag, R, t):
     return apply_pose(np.asarray(R, np.float64), np.asarray(t, np.float64), frag.verts)
 
 
-def write_outputs(out_dir, fset: FragmentSet, R, t, checkpoint_name: str = "", render: bool = True):
+def write_outputs(out_dir, fset: FragmentSet, R, t, checkpoint_name: str = "", render: bool = True,
+                  pieces: dict | None = None):
     """Write ``assembled.ply`` (all parts, coloured), ``poses.json`` and ``before_after.png``;
-    returns their paths."""
+    returns their paths. ``pieces`` (:func:`piece_scores`), where the assembly gives them, adds
+    every fragment's ``placed`` and ``score`` to its entry and the list ``unplaced``."""
     import trimesh
 
     from .render import part_colors, render_panels
@@ -154,8 +241,11 @@ def write_outputs(out_dir, fset: FragmentSet, R, t, checkpoint_name: str = "", r
         "units": "input",
         "convention": "assembled = R @ x + t for every point x of the fragment, in its file's coordinates",
         "checkpoint": checkpoint_name,
-        "poses": {name: {"R": R[i].tolist(), "t": t[i].tolist()} for i, name in enumerate(fset.names)},
+        "poses": {name: {"R": R[i].tolist(), "t": t[i].tolist(), **(pieces or {}).get(name, {})}
+                  for i, name in enumerate(fset.names)},
     }
+    if pieces is not None:
+        poses["unplaced"] = unplaced(pieces)
     paths["poses"] = str(out / "poses.json")
     with open(paths["poses"], "w") as fh:
         json.dump(poses, fh, indent=2)

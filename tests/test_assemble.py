@@ -227,7 +227,8 @@ def test_error_cases(tmp_path, ckpt, capsys):
     # 4 fragments for a checkpoint trained with at most 3 parts
     os.remove(frag / "d_empty.obj")
     trimesh.creation.icosphere().export(str(frag / "d_sphere.obj"))
-    _expect_error([str(frag), "--checkpoint", ckpt], capsys, "4 fragments", "at most 3")
+    # ... and the message names the shipped checkpoint that takes them
+    _expect_error([str(frag), "--checkpoint", ckpt], capsys, "4 fragments", "at most 3", "'fracture' takes 2..8")
     single = tmp_path / "single"
     single.mkdir()
     trimesh.creation.box().export(str(single / "only.obj"))
@@ -264,3 +265,106 @@ def test_unbatched_assemble_validates_its_inputs_and_equals_the_batched_call(ckp
         ja.assemble(params, pts[..., :2], mask, config)
     with pytest.raises(ValueError, match=r"parts must be \[B, P, N, 3\]"):
         ja.assemble(params, pts[0], mask, config)
+
+
+def _clouds(folder, counts, seed=0):
+    """Point-cloud fragments ``p<i>.npy`` of the given point counts (random boxes, apart)."""
+    rng = np.random.default_rng(seed)
+    os.makedirs(folder, exist_ok=True)
+    for i, n in enumerate(counts):
+        np.save(os.path.join(folder, f"p{i}.npy"), rng.uniform(-0.2, 0.2, (n, 3)) + 2.0 * i)
+    return str(folder)
+
+
+def test_the_default_checkpoint_is_the_best_shipped_one_for_the_fragment_count():
+    """Every shipped checkpoint is ranked; the two-part ones by their README row's test PA*
+    (so shipping a better one without re-ranking fails here); ``mating_object`` takes two
+    fragments, ``fracture`` 3..8, nothing shipped takes 9."""
+    import re
+    from jax_assembly.pretrained import BEST_FIRST, available, best_for, parts_range
+    assert sorted(BEST_FIRST) == available()
+    assert parts_range("fracture") == (2, 8) and parts_range("mating_object") == (2, 2)
+    readme = open(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")).read()
+    pa_star = {}
+    for line in readme.splitlines():
+        cells = [c.strip() for c in line.split("|")]
+        if len(cells) > 7 and re.fullmatch(r"`\w+`", cells[1]) and cells[1].strip("`") in BEST_FIRST:
+            pa_star.setdefault(cells[1].strip("`"), float(cells[6].strip("*")))
+    two = [n for n in BEST_FIRST if parts_range(n)[1] == 2]
+    assert len(two) == 3 and two == sorted(two, key=lambda n: -pa_star[n]), pa_star
+    assert best_for(2) == "mating_object" and [best_for(n) for n in range(3, 9)] == ["fracture"] * 6
+    assert best_for(9) is None
+
+
+def test_assemble_picks_that_checkpoint_and_names_a_preset_beyond_them(tmp_path, capsys, monkeypatch):
+    import jax_assembly.train as jt
+    from jax_assembly import presets
+    from jax_assembly.pretrained import available
+    asked = []
+
+    def load(name):
+        asked.append(name)
+        raise FileNotFoundError(f"not loaded: {name}")
+
+    monkeypatch.setattr(jt, "load_checkpoint", load)
+    _expect_error([_clouds(tmp_path / "two", [50, 50])], capsys, "not loaded: mating_object")
+    _expect_error([_clouds(tmp_path / "five", [50] * 5)], capsys, "not loaded: fracture")
+    # 9 fragments: no shipped checkpoint takes them; the message names a preset that does, and
+    # nothing is loaded
+    _expect_error([_clouds(tmp_path / "nine", [50] * 9)], capsys, "9 fragments", "more than 8",
+                  "preset 'fracture20' (not shipped)", "bin/train --config fracture20")
+    assert asked == ["mating_object", "fracture"]
+    assert presets.get("fracture20").data.max_parts >= 9 and "fracture20" not in available()
+
+
+def test_a_far_smaller_fragment_is_named_in_a_warning(tmp_path, ckpt, capsys):
+    """The rule: a mesh's surface area, or a point cloud's point count, below 5 % of the median
+    of the fragments of its kind. Hand-computed areas: boxes of edge 1 (6) and 0.2 (0.24, 4 %) is
+    flagged, 0.25 (0.375, 6.25 %) is not; clouds of 1000, 1000 and 40 points (4 %); a lone cloud
+    among meshes has nothing to compare with. bin/assemble warns, naming it, and still assembles."""
+    from jax_assembly.data import Fragment
+    from jax_assembly.fragments import FragmentSet, fragment_measure, small_fragments
+
+    def box(edge):
+        m = trimesh.creation.box([edge] * 3)
+        return Fragment("b", np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
+
+    def cloud(n):
+        return Fragment("c", np.random.default_rng(n).normal(size=(n, 3)), None)
+
+    assert fragment_measure(box(1.0)) == pytest.approx(6.0, rel=1e-12) and fragment_measure(cloud(40)) == 40
+    fs = lambda frags: FragmentSet([f"f{i}" for i in range(len(frags))], frags, np.zeros(3), 1.0)
+    flagged = small_fragments(fs([box(1.0), box(1.0), box(0.2), cloud(10)]))
+    assert [n for n, _ in flagged] == ["f2"] and flagged[0][1] == pytest.approx(0.04, rel=1e-9)
+    assert small_fragments(fs([box(1.0), box(1.0), box(0.25)])) == []
+    assert [n for n, _ in small_fragments(fs([cloud(1000), cloud(40), cloud(1000)]))] == ["f1"]
+    frag = tmp_path / "f"
+    _write_fragments(str(frag))
+    os.remove(frag / "c_points.npy")
+    trimesh.creation.box([0.03] * 3).export(str(frag / "d_chip.obj"))
+    out = str(tmp_path / "out")
+    assemble_main([str(frag), "--checkpoint", ckpt, "--out", out, "--no-picture"])
+    err = capsys.readouterr().err
+    assert "warning: fragment d_chip.obj is far smaller than the rest" in err and "surface area" in err
+    assert "a_piece.obj" not in err and "b_piece.obj" not in err
+    assert sorted(json.load(open(os.path.join(out, "poses.json")))["poses"]) == ["a_piece.obj", "b_piece.obj",
+                                                                                "d_chip.obj"]
+
+
+def test_per_piece_scores_go_into_poses_json_and_an_unplaced_piece_is_named(tmp_path):
+    """What an assembly that scores its pieces (the matching pipeline's ``Assembly.placed`` /
+    ``score``) hands on: each fragment's entry gets them, ``unplaced`` lists the pieces not
+    placed, and the warning names that one; without scores poses.json has neither."""
+    from jax_assembly.fragments import load_fragment_set, piece_scores, unplaced_warnings, write_outputs
+    frag = str(tmp_path / "f")
+    names = _write_fragments(frag)
+    fset = load_fragment_set(frag)
+    R, t = np.broadcast_to(np.eye(3), (3, 3, 3)), np.zeros((3, 3))
+    pieces = piece_scores(fset.names, np.array([True, False, True]), np.array([12.5, 0.0, 12.5]))
+    doc = json.load(open(write_outputs(str(tmp_path / "o1"), fset, R, t, render=False, pieces=pieces)["poses"]))
+    assert [doc["poses"][n]["placed"] for n in names] == [True, False, True]
+    assert [doc["poses"][n]["score"] for n in names] == [12.5, 0.0, 12.5] and doc["unplaced"] == [names[1]]
+    assert unplaced_warnings(pieces) == [f"fragment {names[1]} was not placed: it matched no other fragment (the "
+                                         f"rest are assembled; its score, 0, is in poses.json)"]
+    doc = json.load(open(write_outputs(str(tmp_path / "o2"), fset, R, t, render=False)["poses"]))
+    assert "unplaced" not in doc and set(doc["poses"][names[0]]) == {"R", "t"}

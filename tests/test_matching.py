@@ -240,6 +240,20 @@ def test_global_solve_recovers_every_pose_from_exact_pairs():
     assert np.asarray(sol.placed).all() and np.asarray(sol.accepted)[~np.eye(6, dtype=bool)].all()
 
 
+def test_a_piece_that_matches_no_other_is_not_placed_and_scores_nothing():
+    """Every pair with piece 3 scores 0 (no matches with it): the other five are placed and
+    recovered, piece 3 is not placed, keeps the identity and scores 0; every placed piece's score
+    is the sum of its accepted pairs' scores (here all its pairs with the other four: 4 x 20)."""
+    pts, mask, rot, trans = _layout(P=6, N=64, seed=2)
+    alone = np.arange(6) == 3
+    score = jnp.asarray(np.where(alone[:, None] | alone[None, :], 0.0, 20.0), jnp.float32)
+    sol = _solve(pts, mask, _exact_hypotheses(rot, trans, score), cycles=jnp.asarray(True))
+    np.testing.assert_array_equal(np.asarray(sol.placed), ~alone)
+    np.testing.assert_allclose(np.asarray(sol.score), np.where(alone, 0.0, 80.0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(sol.rot[3]), np.eye(3), atol=0)
+    assert _anchored_error(sol, rot, trans, pts, jnp.asarray(~alone)) < 1e-4
+
+
 def test_global_solve_outvotes_one_corrupted_pair():
     """The best-scored pair (three times any other) carries a wrong motion. Without the cycle check
     the spanning tree takes it and misplaces the piece grown from it, and the joint refinement

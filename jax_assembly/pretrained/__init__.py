@@ -4,12 +4,18 @@ with its config, training command and evaluation table (``README.md``); they are
 :func:`jax_assembly.train.export.export_checkpoint`. This module imports nothing from the package."""
 from __future__ import annotations
 
+import json
 import os
 
-__all__ = ["available", "pretrained_path", "reference_input", "DEFAULT"]
+__all__ = ["available", "pretrained_path", "reference_input", "DEFAULT", "BEST_FIRST", "parts_range", "best_for"]
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT = "fracture"
+BEST_FIRST = ("mating_object", "mating_contact", "mating", "fracture")
+"""The shipped checkpoints, best first where their part counts overlap: by PA* on generator 1.3's
+test split (two parts: ``mating_object`` 62.64 %, ``mating_contact`` 55.26 %, ``mating`` 32.44 %;
+the README's table); ``fracture`` is the one that takes more than two. What :func:`best_for` (and
+so ``bin/assemble`` without ``--checkpoint``) picks."""
 
 
 def available() -> list:
@@ -24,6 +30,27 @@ def pretrained_path(name: str) -> str:
         raise FileNotFoundError(f"no checkpoint at {name!r} and no shipped checkpoint of that name "
                                 f"(shipped: {', '.join(available()) or 'none'})")
     return path
+
+
+def parts_range(name: str) -> tuple:
+    """``(min_parts, max_parts)`` a shipped checkpoint was trained for (its stored config's
+    ``data`` section), read without loading its parameters."""
+    with open(os.path.join(pretrained_path(name), "config", "metadata"), encoding="utf-8") as fh:
+        data = json.load(fh)["data"]
+    return int(data["min_parts"]), int(data["max_parts"])
+
+
+def best_for(num_parts: int):
+    """The best shipped checkpoint for an object of ``num_parts`` parts: the first of
+    :data:`BEST_FIRST` (then any other shipped one, by name) that is shipped and takes that many
+    (its ``max_parts`` at least ``num_parts``; fewer fill the rest of its slots with padding);
+    ``None`` when every shipped one takes fewer."""
+    shipped = available()
+    order = [n for n in BEST_FIRST if n in shipped] + [n for n in shipped if n not in BEST_FIRST]
+    for name in order:
+        if num_parts <= parts_range(name)[1]:
+            return name
+    return None
 
 
 def reference_input(config, seed: int = 0):
