@@ -3,6 +3,9 @@
 Every timing is the median of ``reps`` runs after a warm-up call; the first
 call's compile time is reported separately. FLOPs come from XLA's cost
 analysis of the compiled step; the matmul peak is measured in the same run.
+The matching pipeline's geometric stages (:mod:`jax_assembly.solve`: pairwise hypotheses and the
+global solve, given matches) are timed per object at several numbers of pieces
+(``--matching-only`` runs those rows alone).
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ import time
 
 import numpy as np
 
-__all__ = ["main", "run_benchmarks"]
+__all__ = ["main", "run_benchmarks", "run_matching", "cut_cloud", "MATCHING_PARTS"]
 
 
 def _median_time(fn, reps):
@@ -134,6 +137,101 @@ def _bench_loading(B, P, N, reps, workdir, quick=False):
     return float(np.median(ts))
 
 
+MATCHING_PARTS = (2, 4, 8, 16, 20)
+"""Numbers of pieces at which the matching rows are measured (the Breaking Bad benchmark takes
+up to 20)."""
+
+
+def cut_cloud(P, N, seed=0, wall=0.02):
+    """``[P, N, 3]``: the unit cube cut into ``P`` pieces (the Voronoi cells of ``P`` random
+    seeds), in the assembled frame. Half of a piece's ``N`` points lie within ``wall`` of one of
+    its walls (its fracture surface: the walls it shares with a neighbour, where the matches are),
+    the rest anywhere in the cell; drawn from a uniform cloud of ``16 P N`` points, with
+    replacement where a cell holds too few."""
+    rng = np.random.default_rng(seed)
+    cloud = rng.uniform(-0.5, 0.5, size=(16 * P * N, 3))
+    seeds = rng.uniform(-0.4, 0.4, size=(P, 3))
+    d2 = np.sum((cloud[:, None] - seeds[None]) ** 2, -1)                                   # M x P
+    cell = np.argmin(d2, -1)
+    # distance to the wall with cell j: (|x - s_j|^2 - |x - s_i|^2) / (2 |s_i - s_j|)
+    gap = np.linalg.norm(seeds[:, None] - seeds[None], axis=-1) + np.eye(P)
+    to_wall = (d2 - d2[np.arange(len(cloud)), cell][:, None]) / (2 * gap[cell])
+    to_wall[np.arange(len(cloud)), cell] = np.inf
+    near = np.min(to_wall, -1) < wall if P > 1 else np.zeros(len(cloud), bool)
+    out = np.empty((P, N, 3))
+    for i in range(P):
+        halves = []
+        for pool, n in ((cloud[(cell == i) & near], N // 2), (cloud[(cell == i) & ~near], N - N // 2)):
+            pool = pool if len(pool) else cloud[cell == i] if np.any(cell == i) else seeds[i][None]
+            halves.append(pool[rng.choice(len(pool), n, replace=len(pool) < n)])
+        out[i] = np.concatenate(halves)
+    return out.astype(np.float32)
+
+
+def _bench_matching_one(P, N, count, reps, opts, seed=0):
+    import jax
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    from . import solve
+    from ._jit import jit
+
+    posed = cut_cloud(P, N, seed)
+    rng = np.random.default_rng(seed + 1)
+    rot = Rotation.random(P, random_state=seed + 2).as_matrix().astype(np.float32)      # input -> assembled
+    trans = rng.normal(size=(P, 3)).astype(np.float32)
+    pts = np.einsum("pji,pnj->pni", rot, posed - trans[:, None])                          # R^T (y - t)
+    mask = np.ones(P, bool)
+    key = jax.random.PRNGKey(seed)
+    matches = jax.jit(solve.true_matches, static_argnames=("count",))(pts, mask, rot, trans, count=count, key=key)
+    pair_opts = {k: opts[k] for k in ("hypotheses", "keep")}
+    t0 = time.perf_counter()
+    pairs = jit(lambda p, m, mt, k: solve.pair_hypotheses(p, m, mt, k, **pair_opts)).lower(pts, mask, matches, key).compile()
+    hyps = jax.block_until_ready(pairs(pts, mask, matches, key))
+    glob = jit(solve.global_solve).lower(pts, mask, hyps).compile()
+    compile_s = time.perf_counter() - t0
+    gflop_pairs, gflop_glob = _flops(pairs) / 1e9, _flops(glob) / 1e9
+    sol = jax.block_until_ready(glob(pts, mask, hyps))
+    # the pipeline as solve.assemble runs it (no final ICP): the two stages, one after the other
+    t_all = _median_time(lambda: glob(pts, mask, pairs(pts, mask, matches, key)), reps)
+    t_pairs = _median_time(lambda: pairs(pts, mask, matches, key), reps)
+    t_glob = _median_time(lambda: glob(pts, mask, hyps), reps)
+    # how right it is (a sanity figure, not the benchmark's subject): every piece's RMS distance
+    # from where the anchor's true pose puts it, over its points
+    a = int(sol.anchor)
+    R_rel = np.einsum("ji,pjk->pik", rot[a], rot)                                          # G_a^-1 G_i
+    t_rel = np.einsum("ji,pj->pi", rot[a], trans - trans[a])
+    err = np.sqrt(np.mean(np.sum((np.einsum("pij,pnj->pni", np.asarray(sol.rot) - R_rel, pts)
+                                  + (np.asarray(sol.trans) - t_rel)[:, None]) ** 2, -1), -1))
+    real = np.asarray(jnp.sum(matches.weight > 0, -1))
+    return {"pieces": P, "points": N, "matches_per_pair": count, "pairs": P * (P - 1) // 2,
+            "touching_pairs": int(np.sum(np.triu(real + real.T, 1) > 0)),
+            "s_per_object": t_all, "pair_hypotheses_s": t_pairs, "global_solve_s": t_glob, "compile_s": compile_s,
+            "gflop": gflop_pairs + gflop_glob, "pair_hypotheses_gflop": gflop_pairs, "global_solve_gflop": gflop_glob,
+            "placed": int(np.sum(np.asarray(sol.placed))), "within_0.05": int(np.sum(err < 0.05))}
+
+
+def growth_exponent(rows) -> float:
+    """The exponent ``a`` of ``seconds ~ P^a`` between the two largest numbers of pieces measured."""
+    (p0, t0), (p1, t1) = [(r["pieces"], r["s_per_object"]) for r in rows[-2:]]
+    return float(np.log(t1 / t0) / np.log(p1 / p0))
+
+
+def run_matching(parts=MATCHING_PARTS, num_points=512, count=20, reps=5, hypotheses=128, keep=4):
+    """The matching rows: for each number of pieces, :func:`cut_cloud` with uniformly random input
+    poses, the true matches (``count`` per pair and direction, :func:`jax_assembly.solve.true_matches`),
+    then the seconds per object of :func:`jax_assembly.solve.assemble` (pairwise hypotheses plus the
+    global solve, jitted, after compile) and of each stage alone, and XLA's count of the compiled
+    pipeline's floating-point operations (``gflop``: what the load of a shared machine does not
+    change); ``placed`` and ``within_0.05``
+    (pieces whose solved pose is within 0.05 RMS of the truth, relative to the anchor) say the solve
+    did its work. ``growth_exponent``: :func:`growth_exponent`."""
+    opts = {"hypotheses": hypotheses, "keep": keep}
+    rows = [_bench_matching_one(P, num_points, count, reps, opts) for P in parts]
+    return {"rows": rows, "hypotheses": hypotheses, "keep": keep,
+            "growth_exponent": growth_exponent(rows) if len(rows) > 1 else float("nan")}
+
+
 _RSS_SCRIPT = r"""
 import json, resource, sys
 sys.path.insert(0, {root!r})
@@ -164,16 +262,39 @@ def _peak_rss_gb(config, B, P):
     return int(out.stdout.strip().splitlines()[-1]) / 1024**2  # ru_maxrss is KiB on Linux
 
 
-def run_benchmarks(quick=False, reps=5, workdir=None, preset=None, assignments=()):
+_QUICK_MATCHING = {"parts": (2, 3), "num_points": 32, "count": 4, "hypotheses": 8, "keep": 2}
+
+
+def _matching_section(quick, reps, parts):
+    if quick:
+        kw = dict(_QUICK_MATCHING, parts=tuple(parts) if parts else _QUICK_MATCHING["parts"])
+        return run_matching(reps=2, **kw)
+    return run_matching(parts=tuple(parts) if parts else MATCHING_PARTS, reps=reps)
+
+
+def _machine():
+    import jax
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()]}
+
+
+def run_benchmarks(quick=False, reps=5, workdir=None, preset=None, assignments=(), matching_parts=None,
+                   matching_only=False):
     """All measurements as a dict. ``preset`` (a name of :mod:`jax_assembly.presets`) measures
     that configuration's model and point count at its recipes' batch shapes (4 objects x 8
     parts, as the fracture presets train, and 8 x 2, as the mating presets train) instead of
     the default architecture at 512 points (4 x 8 and 16 x 2). ``assignments`` (``key=value``
     strings, as ``bin/train --set``) change the measured configuration, e.g.
-    ``("model.fa_width=64",)``; the batch shapes stay."""
-    import jax
+    ``("model.fa_width=64",)``; the batch shapes stay. The matching rows (:func:`run_matching`)
+    are measured at ``matching_parts`` pieces (default :data:`MATCHING_PARTS`; ``quick``: 2 and 3
+    pieces of 32 points); ``matching_only`` measures nothing else."""
     from .config import Config, DataConfig, override
     from .presets import get
+
+    if matching_only:
+        return {"machine": _machine(), "config": {"quick": quick, "matching_only": True},
+                "matching": _matching_section(quick, reps, matching_parts)}
 
     if quick:  # the recipe's architecture at the smoke config's sizes: the machinery, compiled fast
         from .presets import RECIPE_MODEL
@@ -192,9 +313,7 @@ def run_benchmarks(quick=False, reps=5, workdir=None, preset=None, assignments=(
     cfg = lambda P: dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=P))
     workdir = workdir or tempfile.mkdtemp(prefix="jax_assembly_bench_")
     res = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
-                    "devices": [str(d) for d in jax.devices()]},
+        "machine": _machine(),
         "config": {"name": base.name, "encoder": base.model.encoder, "rot_head": base.model.rot_head,
                    "num_points": base.data.num_points, "k": base.model.k,
                    "feat_dim": base.model.feat_dim, "edge_channels": base.model.edge_channels,
@@ -218,10 +337,24 @@ def run_benchmarks(quick=False, reps=5, workdir=None, preset=None, assignments=(
     res["peak_rss_gb"] = {"batch": f"{B} objects x {P} parts", "train_step": rss, "separate_process": not quick}
     for k in ("train_8_parts", "train_2_parts"):
         res[k]["fraction_of_matmul_peak"] = res[k]["step_gflops_per_s"] / res["matmul_peak_gflops_per_s"]
+    res["matching"] = _matching_section(quick, reps, matching_parts)
     return res
 
 
+def _matching_rows(m):
+    ms = lambda s: f"{1000 * s:.1f} ms"
+    rows = [(f"matching solve, {r['pieces']} pieces ({r['matches_per_pair']} matches / pair)", ms(r["s_per_object"]),
+             f"pairs {ms(r['pair_hypotheses_s'])} + global {ms(r['global_solve_s'])}; {r['gflop']:.2f} GFLOP; "
+             f"compile {r['compile_s']:.1f} s; placed {r['placed']}/{r['pieces']}") for r in m["rows"]]
+    if len(m["rows"]) > 1:
+        rows.append(("matching solve, growth in pieces", f"P^{m['growth_exponent']:.2f}",
+                     f"between {m['rows'][-2]['pieces']} and {m['rows'][-1]['pieces']} pieces"))
+    return rows
+
+
 def format_report(res) -> str:
+    if "train_8_parts" not in res:
+        return _table(_matching_rows(res["matching"]))
     t8, t2, a = res["train_8_parts"], res["train_2_parts"], res["assemble"]
     ms = lambda s: f"{1000 * s:.1f} ms"
     rows = [
@@ -237,6 +370,10 @@ def format_report(res) -> str:
         ("achieved in train step", f"{t8['step_gflops_per_s']:.1f} GFLOP/s",
          f"{100 * t8['fraction_of_matmul_peak']:.1f}% of matmul peak {res['matmul_peak_gflops_per_s']:.0f} GFLOP/s"),
     ]
+    return _table(rows + _matching_rows(res["matching"]))
+
+
+def _table(rows) -> str:
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
     return "\n".join(f"{r[0].ljust(w0)}  {r[1].rjust(w1)}  {r[2]}" for r in rows)
@@ -251,9 +388,16 @@ def main(argv=None):
                    help="measure a named configuration (e.g. mating: the CPU recipe) at its batch shapes")
     p.add_argument("--set", dest="assignments", action="append", default=[], metavar="KEY=VALUE",
                    help="change the measured configuration as bin/train --set does, e.g. --set model.fa_width=64")
+    p.add_argument("--matching-parts", type=int, nargs="+", default=None, metavar="P",
+                   help="numbers of pieces of the matching rows (default: %s)" % " ".join(map(str, MATCHING_PARTS)))
+    p.add_argument("--matching-only", action="store_true",
+                   help="only the matching rows: pairwise hypotheses + global solve per object, given matches")
     args = p.parse_args(argv)
+    if args.matching_parts and min(args.matching_parts) < 2:
+        p.error("--matching-parts: at least 2 pieces")
     try:
-        res = run_benchmarks(quick=args.quick, reps=args.reps, preset=args.preset, assignments=args.assignments)
+        res = run_benchmarks(quick=args.quick, reps=args.reps, preset=args.preset, assignments=args.assignments,
+                             matching_parts=args.matching_parts, matching_only=args.matching_only)
     except (KeyError, ValueError) as e:
         p.error(str(e).strip('"'))
     res["command"] = "bin/bench " + " ".join(argv if argv is not None else sys.argv[1:])

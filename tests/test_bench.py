@@ -42,9 +42,44 @@ def test_bench_quick_writes_valid_json(tmp_path):
                                 rtol=1e-12, atol=0.0)
     # --set changes what is measured, and the JSON says so
     assert doc["config"]["fa_width"] == 12 and doc["config"]["overrides"] == ["model.fa_width=12"]
+    # the matching rows: the quick sizes, every figure finite, the growth exponent what it is
+    # defined as, and the table (also alone, as --matching-only prints it) shows one row each
+    m = doc["matching"]
+    assert [r["pieces"] for r in m["rows"]] == [2, 3] and [r["pairs"] for r in m["rows"]] == [1, 3]
+    for r in m["rows"]:
+        for key in ("s_per_object", "pair_hypotheses_s", "global_solve_s", "compile_s", "gflop"):
+            assert math.isfinite(r[key]) and r[key] > 0, key
+        assert 1 <= r["placed"] <= r["pieces"] and 0 <= r["within_0.05"] <= r["pieces"]
+        assert 0 <= r["touching_pairs"] <= r["pairs"]
+    (a, b) = m["rows"]
+    chex.assert_trees_all_close(m["growth_exponent"], math.log(b["s_per_object"] / a["s_per_object"]) / math.log(1.5),
+                                rtol=1e-9, atol=0.0)
+    from jax_assembly.bench import format_report
+    alone = format_report({"machine": doc["machine"], "matching": m})
+    assert "matching solve, 2 pieces" in res.stdout and "matching solve, 3 pieces" in alone
+    assert "train step" not in alone and alone.count("\n") == 2
 
 
 def test_bench_rejects_an_unknown_key():
     res = subprocess.run([sys.executable, os.path.join(ROOT, "bin", "bench"), "--quick", "--set", "model.no_such=1"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "unknown config key" in res.stderr
+
+
+def test_cut_cloud_gives_voronoi_pieces_whose_walls_carry_matches():
+    """cut_cloud's pieces: in the unit cube and disjoint (no point in two pieces), and their walls
+    carry matches: the true matches (radius 0.04) join every piece to some other."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax_assembly import solve
+    from jax_assembly.bench import cut_cloud
+    pts = cut_cloud(4, 64, seed=3)
+    assert pts.shape == (4, 64, 3) and np.all(np.abs(pts) <= 0.5)
+    eye = jnp.broadcast_to(jnp.eye(3), (4, 3, 3))
+    m = solve.true_matches(jnp.asarray(pts), jnp.ones(4, bool), eye, jnp.zeros((4, 3)))
+    touching = np.asarray(jnp.sum(m.weight, -1)) > 0
+    assert touching.any(1).all() and not np.diag(touching).any()
+    # the pieces do not overlap: a point's nearest point of another piece is never at distance 0
+    d = np.linalg.norm(pts[:, None, :, None] - pts[None, :, None], axis=-1)                   # i, j, n, m
+    assert all(d[i, j].min() > 0 for i in range(4) for j in range(4) if i != j)
