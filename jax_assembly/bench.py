@@ -344,7 +344,7 @@ def run_benchmarks(quick=False, reps=5, workdir=None, preset=None, assignments=(
 def _matching_rows(m):
     ms = lambda s: f"{1000 * s:.1f} ms"
     rows = [(f"matching solve, {r['pieces']} pieces ({r['matches_per_pair']} matches / pair)", ms(r["s_per_object"]),
-             f"pairs {ms(r['pair_hypotheses_s'])} + global {ms(r['global_solve_s'])}; {r['gflop']:.2f} GFLOP; "
+             f"pairs {ms(r['pair_hypotheses_s'])} + global {ms(r['global_solve_s'])}; {1000 * r['gflop']:.1f} MFLOP; "
              f"compile {r['compile_s']:.1f} s; placed {r['placed']}/{r['pieces']}") for r in m["rows"]]
     if len(m["rows"]) > 1:
         rows.append(("matching solve, growth in pieces", f"P^{m['growth_exponent']:.2f}",
