@@ -163,7 +163,7 @@ def pair_hypotheses(points_PxNx3, mask_P, matches: Matches, key, hypotheses: int
     ``fold_in(fold_in(key, i), j)``): ``keep`` motions of piece i into piece j's input frame, their
     inverses for ``(j, i)`` (:func:`symmetric_hypotheses`). ``overlap > 0`` multiplies every kept
     hypothesis's score by ``1 - overlap * share``, with ``share`` the mean share of both pieces'
-    outer points (those in no match) that end on the other piece (refine's penalty,
+    outer points (those in no match) that end on the other piece (the greedy assembly's penalty,
     :data:`~.greedy.OVERLAP_SCALE`), and re-sorts. ``icp_iters > 0`` finishes each pair's best
     hypothesis with ``icp_iters`` rounds of :func:`~.icp.refine_poses`' soft ICP between the two
     pieces' matched points (those of the pair's matches as contact points, ``icp_fraction`` of the
