@@ -68,7 +68,8 @@ def test_default_bin_assemble_works_out_of_the_box(tmp_path):
     res = subprocess.run([sys.executable, os.path.join(root, "bin", "assemble"), str(frag)],
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert "checkpoint 'mating'" in res.stdout
+    # the best shipped model for two fragments (pretrained.best_for: mating_object today)
+    assert f"checkpoint '{ja.pretrained.best_for(2)}'" in res.stdout
     out = str(frag) + "_assembled"
     for f in ("assembled.ply", "poses.json", "before_after.png"):
         assert os.path.isfile(os.path.join(out, f))

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import geometry
 from .._jit import jit
 from ..config import MODEL_SECTIONS, Config, ModelConfig
 from .correlation import correlate, g_proj_init
@@ -271,6 +272,11 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
     if refine and cfg.object_pose:
         out.update(rot_parts=out["rot"], trans_parts=out["trans"])
         out["rot"], out["trans"] = object_pose(gen["object"], parts_BxPxNx3, mask, out["rot"], out["trans"], cfg)
+    if refine and (cfg.refine_iters or cfg.object_pose):
+        # the solve composes many rotations (ICP rounds, pairs grown from pairs, the object's turn):
+        # float32 products drift from orthonormal by ~1e-6; hand out the nearest rotations
+        # (padded parts keep their exact identity)
+        out["rot"] = jnp.where(mask[..., None, None], geometry.nearest_rotation(out["rot"]), out["rot"])
     return out
 
 
