@@ -283,7 +283,7 @@ def to_matches(out: MatcherOutput, count: int, touch_threshold: float = 0.5, min
     P = out.cand.shape[0]
     src = jnp.take_along_axis(jnp.broadcast_to(out.cand[:, None], (P, P, K)), a, -1)
     dst = jnp.take_along_axis(jnp.broadcast_to(out.cand[None, :], (P, P, K)), b, -1)
-    gate = jax.nn.sigmoid(out.touch) >= touch_threshold                                # -inf -> 0
+    gate = jnp.isfinite(out.touch) & (jax.nn.sigmoid(out.touch) >= touch_threshold)   # invalid pairs: -inf
     w = (gate[..., None] & (top_p >= min_prob)).astype(jnp.float32)
     return Matches(src, dst, w)
 
