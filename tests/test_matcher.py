@@ -80,15 +80,25 @@ def test_assignment_invariant_to_independent_poses_of_the_pieces():
     np.testing.assert_allclose(out2.touch, out.touch, atol=tol)
 
 
+def _padded(seed=4):
+    """Three pieces in five slots (valid at 0, 2, 3; junk points in the padded ones)."""
+    pts = _pieces(3, seed=seed)
+    junk = jnp.full((2, N, 3), 7.0)
+    return (pts, jnp.concatenate([pts[:1], junk[:1], pts[1:], junk[1:]]),
+            jnp.array([True, False, True, True, False]), np.array([0, 2, 3]))
+
+
 def test_pair_symmetry_and_permutation_of_pieces():
-    params, pts = _params(), _pieces(4, seed=3)
-    mask = jnp.array([True, True, False, True])
+    params = _params()
+    _, pts, mask, _ = _padded(3)
     out = _apply()(params, pts, mask)
     # (j, i) is (i, j) with the roles swapped
     np.testing.assert_allclose(np.swapaxes(out.row_log, 0, 1), np.swapaxes(out.col_log, -1, -2), atol=1e-6)
     np.testing.assert_allclose(out.touch, out.touch.T, atol=1e-6)
-    assert np.all(np.isneginf(np.asarray(out.touch)[[0, 1, 2, 3, 2, 2, 0, 1, 3], [0, 1, 2, 3, 0, 1, 2, 2, 2]]))
-    perm = np.array([3, 0, 2, 1])
+    t = np.asarray(out.touch)
+    assert np.all(np.isneginf(np.diag(t))) and np.all(np.isneginf(t[[1, 4]])) and np.all(np.isneginf(t[:, [1, 4]]))
+    assert np.all(np.isfinite(t[[0, 0, 2], [2, 3, 3]]))
+    perm = np.array([3, 0, 4, 2, 1])
     outp = _apply()(params, pts[perm], mask[perm])
     np.testing.assert_array_equal(outp.cand, np.asarray(out.cand)[perm])
     np.testing.assert_allclose(outp.saliency, np.asarray(out.saliency)[perm], atol=1e-6)
@@ -97,13 +107,10 @@ def test_pair_symmetry_and_permutation_of_pieces():
 
 
 def test_padded_pieces_are_ignored():
-    params, pts, mask = _params(), _pieces(3, seed=4), jnp.ones(3, bool)
-    out = _apply()(params, pts, mask)
-    junk = jnp.full((2, N, 3), 7.0)
-    pts5 = jnp.concatenate([pts[:1], junk[:1], pts[1:], junk[1:]])            # valid at 0, 2, 3
-    mask5 = jnp.array([True, False, True, True, False])
+    params = _params()
+    pts, pts5, mask5, keep = _padded(4)
+    out = _apply()(params, pts, jnp.ones(3, bool))
     out5 = _apply()(params, pts5, mask5)
-    keep = np.array([0, 2, 3])
     np.testing.assert_array_equal(np.asarray(out5.cand)[keep], out.cand)
     np.testing.assert_allclose(np.asarray(out5.row_log)[keep][:, keep], out.row_log, atol=1e-6)
     np.testing.assert_allclose(np.asarray(out5.touch)[keep][:, keep], out.touch, atol=1e-6)

@@ -16,11 +16,23 @@ only the input points and the matches (indices), whatever the input rotations.
 
     python -u scripts/matching/matching_oracle.py --limit 24 --counts 0 40 20 10 --outliers 0 --out docs/results/matching/oracle_counts.val24.json
 
+``--matcher PARAMS`` takes the matches from a trained learned matcher instead
+(``jax_assembly.model.matcher``, parameters from ``scripts/matching/train_matcher.py``): its top
+``count`` partners per ordered pair (``--counts``; ``--touch-threshold``, ``--min-prob``), and every
+row then also reports the matches' precision (a match is right when its two points lie within
+``--eps`` of each other in the assembled frame), the right matches per neighbour pair (both
+directions), the matches given to pairs that do not touch, the touch score's precision and recall
+on the pairs of pieces, the share of the candidates that are contact points, and the matcher's
+seconds per sample (after its compilation) beside the assembly's:
+
+    python -u scripts/matching/matching_oracle.py --limit 24 --matcher runs/matcher/matcher.npz --counts 20 10 --out docs/results/matching/matcher.val24.json
+
 The split is built as the ``fracture`` preset builds it (``ensure_benchmark``) unless its split
 file is already there. ``python scripts/matching/matching_oracle.py --table FILE...`` prints the results
-files as one markdown table.
+files as one markdown table (``--matcher-table FILE...``: the learned matcher's).
 """
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -36,6 +48,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from common import write_json  # noqa: E402  (scripts/common.py)
 from jax_assembly import geometry as g
 from jax_assembly import metrics, presets
+from jax_assembly.model import matcher as mm
 from jax_assembly.model import matching as mt
 from jax_assembly.train.data import ensure_benchmark, open_split
 
@@ -75,6 +88,48 @@ def _pair_correct(points, R_gt, t_gt, rot, trans):
     return jax.lax.map(one, jnp.arange(P))
 
 
+@functools.lru_cache(maxsize=None)
+def _learned(path, count, touch_threshold, min_prob):
+    params, cfg = mm.load_params(path)
+    count = count if 0 < count <= cfg.candidates else cfg.candidates   # 0: every candidate
+    fn = jax.jit(lambda p, m: mm.match_batch(params, p, m, cfg, count, touch_threshold, min_prob))
+    return fn, cfg
+
+
+def matcher_stats(pts, mask, R, t, m, out, touch, eps, min_touch, touch_threshold):
+    """Sums over a batch of the learned matches' quality (see the module doc): a dict of counts."""
+    posed = np.asarray(g.apply_pose(R, t, pts))                                           # B x P x N x 3
+    src, dst, w = (np.asarray(x) for x in m)
+    B, P = w.shape[:2]
+    bi = np.arange(B)[:, None, None, None]
+    ii, jj = np.arange(P)[None, :, None, None], np.arange(P)[None, None, :, None]
+    d = np.linalg.norm(posed[bi, ii, src] - posed[bi, jj, dst], axis=-1)                  # B x P x P x K
+    right = (d < eps) & (w > 0)
+    maskn = np.asarray(mask)
+    valid = maskn[:, :, None] & maskn[:, None, :] & ~np.eye(P, dtype=bool)[None]
+    neigh = valid & (touch >= min_touch)
+    non = valid & (touch == 0)
+    upper = np.triu(np.ones((P, P), bool), 1)[None]
+    pred = (1 / (1 + np.exp(-np.asarray(out.touch)))) >= touch_threshold
+    sal = np.asarray(out.saliency)
+    tm = _true(eps, 0)(pts, mask, R, t, jax.random.split(jax.random.PRNGKey(0), B))
+    contact = np.asarray(jnp.sum(tm.weight, 2) > 0)                                       # B x P x N
+    cand_contact = np.take_along_axis(contact, np.asarray(out.cand), -1)                  # B x P x K
+    per_pair = (right.sum(-1) + np.swapaxes(right.sum(-1), 1, 2))                         # both directions
+    return {
+        "delivered": int((w > 0).sum()), "right": int(right.sum()),
+        "delivered_neighbour": int(((w > 0) & neigh[..., None]).sum()), "right_neighbour": int((right & neigh[..., None]).sum()),
+        "delivered_non_touching": int(((w > 0) & non[..., None]).sum()),
+        "right_per_neighbour_pair": list(per_pair[neigh & upper].astype(int)),
+        "pairs_neighbour": int((neigh & upper).sum()), "pairs_non_touching": int((non & upper).sum()),
+        "touch_tp": int((pred & neigh & upper).sum()), "touch_fp": int((pred & ~neigh & valid & upper).sum()),
+        "touch_fp_non_touching": int((pred & non & upper).sum()),
+        "cand_contact": int(cand_contact[maskn].sum()), "cand": int(cand_contact[maskn].size),
+        "contact_points": int(contact[maskn].sum()), "points": int(contact[maskn].size),
+        "saliency_valid": bool(np.all(np.isfinite(sal))),
+    }
+
+
 def run_row(ds, n, args, count, outliers, spurious):
     kw = dict(hypotheses=args.hypotheses, tol=args.tol, keep=args.keep, overlap=args.overlap, icp_iters=args.icp,
               min_score=args.min_score, solve_iters=args.solve_iters, final_icp=args.final_icp,
@@ -82,6 +137,7 @@ def run_row(ds, n, args, count, outliers, spurious):
     acc = {k: [] for k in ("pa_star", "pa_star_tree", "pa_anchor_given", "parts")}
     pair_ok, pair_any, sizes, false_acc, nonneigh, placed = [], [], [], 0, 0, []
     seconds, compile_s = 0.0, 0.0
+    learned, match_s, match_compile_s = {}, 0.0, 0.0
     key = jax.random.PRNGKey(args.seed)
     for bi, lo in enumerate(range(0, n, args.batch)):
         idx = args.start + np.arange(lo, min(n, lo + args.batch)) * args.every
@@ -90,7 +146,24 @@ def run_row(ds, n, args, count, outliers, spurious):
         kb = jax.random.fold_in(key, bi)
         truth = _true(args.eps, 0)(pts, mask, R, t, jax.random.split(kb, len(idx)))
         touch = np.asarray(jnp.sum(truth.weight, -1) + jnp.swapaxes(jnp.sum(truth.weight, -1), 1, 2))  # B x P x P
-        m = make_matches(pts, mask, R, t, kb, args.eps, count, outliers, spurious, args.consistent)
+        if args.matcher:
+            fn, mcfg = _learned(args.matcher, count, args.touch_threshold, args.min_prob)
+            t0 = time.perf_counter()
+            m, out = fn(pts, mask)
+            jax.block_until_ready(m.weight)
+            dt = time.perf_counter() - t0
+            if bi == 0:   # the first call compiles: time it again
+                match_compile_s = dt
+                t0 = time.perf_counter()
+                m, out = fn(pts, mask)
+                jax.block_until_ready(m.weight)
+                dt = time.perf_counter() - t0
+            match_s += dt
+            st = matcher_stats(pts, mask, R, t, m, out, touch, args.eps, args.min_touch, args.touch_threshold)
+            for k, v in st.items():
+                learned[k] = learned.get(k, [] if isinstance(v, list) else 0) + v
+        else:
+            m = make_matches(pts, mask, R, t, kb, args.eps, count, outliers, spurious, args.consistent)
         t0 = time.perf_counter()
         sol, hyps = mt.assemble_batch(pts, mask, m, jax.random.fold_in(kb, 7), **kw)
         jax.block_until_ready(sol.rot)
@@ -132,7 +205,28 @@ def run_row(ds, n, args, count, outliers, spurious):
     for name, sel in (("2-3", parts <= 3), ("4-5", (parts >= 4) & (parts <= 5)), ("6-8", parts >= 6)):
         if sel.any():
             by[name] = {"samples": int(sel.sum()), "pa_star": float(np.mean(np.asarray(acc["pa_star"])[sel]))}
+    extra = {}
+    if args.matcher:
+        L = learned
+        rpp = np.asarray(L["right_per_neighbour_pair"])
+        extra = {"matcher": {
+            "params": args.matcher, "candidates": mcfg.candidates, "touch_threshold": args.touch_threshold,
+            "min_prob": args.min_prob,
+            "precision": L["right"] / max(L["delivered"], 1),
+            "precision_neighbour": L["right_neighbour"] / max(L["delivered_neighbour"], 1),
+            "delivered_per_neighbour_pair": L["delivered_neighbour"] / max(L["pairs_neighbour"], 1),
+            "right_per_neighbour_pair_mean": float(rpp.mean()) if rpp.size else 0.0,
+            "right_per_neighbour_pair_median": float(np.median(rpp)) if rpp.size else 0.0,
+            "neighbour_pairs_with_10_right": float(np.mean(rpp >= 10)) if rpp.size else 0.0,
+            "delivered_per_non_touching_pair": L["delivered_non_touching"] / max(L["pairs_non_touching"], 1),
+            "touch_precision": L["touch_tp"] / max(L["touch_tp"] + L["touch_fp"], 1),
+            "touch_recall": L["touch_tp"] / max(L["pairs_neighbour"], 1),
+            "non_touching_pairs_kept": L["touch_fp_non_touching"],
+            "candidate_contact_share": L["cand_contact"] / max(L["cand"], 1),
+            "contact_share": L["contact_points"] / max(L["points"], 1),
+            "seconds_per_sample": match_s / len(parts), "compile_seconds": match_compile_s}}
     return {
+        **extra,
         "count": count, "outliers": outliers, "spurious": spurious, "samples": int(len(parts)),
         "pa_star": float(np.mean(acc["pa_star"])), "pa_star_tree": float(np.mean(acc["pa_star_tree"])),
         "pa_anchor_given": float(np.mean(acc["pa_anchor_given"])),
@@ -164,12 +258,40 @@ def table(paths):
     return "\n".join(lines)
 
 
+def matcher_table(paths):
+    """The markdown table of learned-matcher results files ``paths``."""
+    head = ("| matches per pair and direction | touch threshold | candidates that are contact points % "
+            "| precision (all / neighbour pairs) % | right matches per neighbour pair (mean / median) "
+            "| matches per non-touching pair | touching pairs: precision / recall % | pairs right (best / any kept) % "
+            "| non-touching pairs accepted | PA* % | PA* of the tree alone % | PA, anchor given % | s / sample (matcher + assembly) |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for path in paths:
+        with open(path) as f:
+            doc = json.load(f)
+        for r in doc["rows"]:
+            x = r["matcher"]
+            lines.append(
+                f"| {r['count']} | {x['touch_threshold']} | {100 * x['candidate_contact_share']:.1f} "
+                f"| {100 * x['precision']:.1f} / {100 * x['precision_neighbour']:.1f} "
+                f"| {x['right_per_neighbour_pair_mean']:.1f} / {x['right_per_neighbour_pair_median']:.0f} "
+                f"| {x['delivered_per_non_touching_pair']:.1f} | {100 * x['touch_precision']:.1f} / {100 * x['touch_recall']:.1f} "
+                f"| {100 * r['pair_success']:.1f} / {100 * r['pair_success_any']:.1f} "
+                f"| {r['non_touching_accepted']} of {r['non_touching_pairs']} | **{100 * r['pa_star']:.1f}** "
+                f"| {100 * r['pa_star_tree']:.1f} | {100 * r['pa_anchor_given']:.1f} "
+                f"| {x['seconds_per_sample']:.2f} + {r['seconds_per_sample']:.2f} |")
+    return "\n".join(lines)
+
+
 def main():
     if sys.argv[1:2] == ["--table"]:
         print(table(sys.argv[2:]))
         return
+    if sys.argv[1:2] == ["--matcher-table"]:
+        print(matcher_table(sys.argv[2:]))
+        return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="fracture")
+    p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
     p.add_argument("--split", default="val")
     p.add_argument("--limit", type=int, default=24, help="this many samples (0: the whole split)")
     p.add_argument("--every", type=int, default=1, help="take every k-th sample of the split")
@@ -193,10 +315,15 @@ def main():
     p.add_argument("--no-cycles", action="store_true", help="no triangle weighting in the global solve")
     p.add_argument("--min-touch", type=int, default=6,
                    help="a pair counts as neighbours with at least this many true matches (both directions)")
+    p.add_argument("--matcher", default="", help="a learned matcher's parameters (.npz): its matches, not the true ones")
+    p.add_argument("--touch-threshold", type=float, default=0.5, help="the learned matcher's touch probability that keeps a pair")
+    p.add_argument("--min-prob", type=float, default=0.05, help="the learned matcher's least match probability kept")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out")
     args = p.parse_args()
     cfg = presets.get(args.preset)
+    if args.root:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.root))
     if not os.path.isfile(os.path.join(cfg.data.root, f"{cfg.data.subset_name}.{args.split}.txt")):
         ensure_benchmark(cfg.data)
     ds = open_split(cfg.data, args.split)
@@ -214,6 +341,7 @@ def main():
            "icp": args.icp, "final_icp": args.final_icp, "min_score": args.min_score,
            "solve_iters": args.solve_iters, "cycles": not args.no_cycles,
            "consistent_spurious": args.consistent, "min_touch": args.min_touch, "seed": args.seed,
+           "matcher": args.matcher or None,
            "devices": str(jax.devices()), "rows": rows}
     if args.out:
         write_json(args.out, doc)
