@@ -116,6 +116,9 @@ def matcher_stats(pts, mask, R, t, m, out, touch, eps, min_touch, touch_threshol
     contact = np.asarray(jnp.sum(tm.weight, 2) > 0)                                       # B x P x N
     cand_contact = np.take_along_axis(contact, np.asarray(out.cand), -1)                  # B x P x K
     per_pair = (right.sum(-1) + np.swapaxes(right.sum(-1), 1, 2))                         # both directions
+    cp = np.take_along_axis(posed, np.asarray(out.cand)[..., None], 2)                    # B x P x K x 3
+    dc = np.linalg.norm(cp[:, :, None, :, None] - cp[:, None, :, None, :], axis=-1)       # B x P x P x K x K
+    has = np.any(dc < eps, -1)                                                             # a partner among j's candidates
     return {
         "delivered": int((w > 0).sum()), "right": int(right.sum()),
         "delivered_neighbour": int(((w > 0) & neigh[..., None]).sum()), "right_neighbour": int((right & neigh[..., None]).sum()),
@@ -124,6 +127,7 @@ def matcher_stats(pts, mask, R, t, m, out, touch, eps, min_touch, touch_threshol
         "pairs_neighbour": int((neigh & upper).sum()), "pairs_non_touching": int((non & upper).sum()),
         "touch_tp": int((pred & neigh & upper).sum()), "touch_fp": int((pred & ~neigh & valid & upper).sum()),
         "touch_fp_non_touching": int((pred & non & upper).sum()),
+        "rows_with_partner": int((has & neigh[..., None]).sum()), "rows_neighbour": int(neigh.sum()) * has.shape[-1],
         "cand_contact": int(cand_contact[maskn].sum()), "cand": int(cand_contact[maskn].size),
         "contact_points": int(contact[maskn].sum()), "points": int(contact[maskn].size),
         "saliency_valid": bool(np.all(np.isfinite(sal))),
@@ -223,6 +227,7 @@ def run_row(ds, n, args, count, outliers, spurious):
             "touch_recall": L["touch_tp"] / max(L["pairs_neighbour"], 1),
             "non_touching_pairs_kept": L["touch_fp_non_touching"],
             "candidate_contact_share": L["cand_contact"] / max(L["cand"], 1),
+            "candidates_with_partner_neighbour": L["rows_with_partner"] / max(L["rows_neighbour"], 1),
             "contact_share": L["contact_points"] / max(L["points"], 1),
             "seconds_per_sample": match_s / len(parts), "compile_seconds": match_compile_s}}
     return {
