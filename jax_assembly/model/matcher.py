@@ -66,8 +66,8 @@ class MatcherConfig:
     (those of :mod:`.encoder`'s frame-averaged encoder: ``model.k``, ``fa_channels``,
     ``fa_width``); ``dim``: descriptor width; ``layers``: self+cross attention rounds;
     ``candidates``: ``K`` per piece; ``train_edges``: whether gradients reach the point network's two
-    edge convolutions (off: they stay as initialised, e.g. from a shipped encoder, and a training
-    step costs a fraction: only the point block and what follows it learn); ``eps``: radius of a true match; ``min_touch``: true matches
+    edge convolutions (off: they stay as initialised, e.g. from a shipped encoder, the backward
+    pass skips them, and only the point block and what follows it learn); ``eps``: radius of a true match; ``min_touch``: true matches
     (both directions) that make two pieces neighbours; loss weights ``w_*``."""
     k: int = 16
     channels: int = 16
