@@ -178,13 +178,17 @@ def norm_apply(params, x_xCx3, mode="instance", mask=None, vec_axis=-1, eps=1e-5
       per-channel rescaling, so it never turns a near-zero vector (whose direction is
       rounding noise) into a unit-size one: float32 equivariance errors stay at the
       level of the inputs' instead of being amplified through deep stacks;
-    * ``'none'``: identity.
+    * ``'none'``: identity;
+    * a callable ``mode(params, x, vec_axis) -> out``: a norm with state (the model's batch norm,
+      :mod:`jax_assembly.model.norm_state`), which then owns the whole computation.
 
     ``mask`` (boolean, shape = the first leading axes of ``x``) excludes padded
     points from ``instance*`` statistics. ``eps`` is added to the variance (mean square
     for the RMS modes); with ``eps > 0`` the layer is not exactly scale-invariant for
     features whose mean square is comparable to ``eps``.
     """
+    if callable(mode):  # a norm with state, bound to its layer by the caller (jax_assembly.model.norm_state)
+        return mode(params, x_xCx3, vec_axis)
     if mode not in NORM_MODES:
         raise ValueError(f"unknown norm mode {mode!r}; expected one of {NORM_MODES}")
     if mode == "none":

@@ -25,6 +25,7 @@ from ..config import MODEL_SECTIONS, Config, ModelConfig
 from .correlation import correlate, g_proj_init
 from .encoder import encode_part, encoder_apply, encoder_init
 from .heads import Decoder, Discriminator, pose_head_apply, pose_head_init
+from .norm_state import encode_parts_batch_norm, init_stats, uses_batch_norm
 from .refine import refine_poses
 
 __all__ = ["model_config", "object_stage_config", "init_params", "forward", "centre_parts", "encode", "pose", "solve", "moves_network_poses",
@@ -57,6 +58,10 @@ def object_stage_config(config) -> ModelConfig:
 
 def _check_sections(cfg):
     """Refuse settings that do not combine, section by section."""
+    # encoder
+    if uses_batch_norm(cfg) and (cfg.encoder != "vn" or cfg.encoder_chunk):
+        raise ValueError("model.norm='batch' batch-normalises the VN encoder over the whole batch: it needs "
+                         f"encoder='vn' and encoder_chunk=0 (got {cfg.encoder!r}, {cfg.encoder_chunk})")
     # pose head
     if cfg.corr_residual and not cfg.corr:
         raise ValueError("model.corr_residual=True adds the part correlation to F_i, but model.corr is False "
@@ -92,8 +97,9 @@ def init_params(key, config):
 
     ``gen`` holds everything the generator optimiser trains (encoder with its contact head,
     ``G`` projection when ``corr`` is on, pose head, decoder, the object stage's network);
-    ``disc`` the discriminator (empty when ``model.adv`` is off). There is no normalisation
-    state (see :mod:`jax_assembly.vn`).
+    ``disc`` the discriminator (empty when ``model.adv`` is off). With ``model.norm="batch"``
+    there is a third entry, ``stats``: the batch norms' running averages, which no optimiser
+    trains (:mod:`jax_assembly.model.norm_state`); the other norms have no state.
     """
     cfg = model_config(config)
     _check_sections(cfg)
@@ -109,6 +115,8 @@ def init_params(key, config):
     disc = {}
     if cfg.adv:
         disc = Discriminator(tuple(cfg.disc_widths)).init(ks[4], jnp.zeros((8, 3)), jnp.ones((8,), bool))["params"]
+    if uses_batch_norm(cfg):
+        return {"gen": gen, "disc": disc, "stats": init_stats(cfg)}
     return {"gen": gen, "disc": disc}
 
 
@@ -183,20 +191,37 @@ def centre_parts(parts_BxPxNx3, mask_BxP):
     return jnp.where(mask_BxP[..., None, None], centred, placeholder), centroid
 
 
-def encode(gen, centred_BxPxNx3, cfg, whole_BxNx3=None):
+def encode(gen, centred_BxPxNx3, cfg, whole_BxNx3=None, stats=None, mask_BxP=None, train=False):
     """The encoder stage (section ``encoder``, with ``contact_head``): the centred parts ->
     ``{"F", "inv"}`` ``[B, P, f, 3]``, with the contact head ``"contact_logits"`` ``[B, P, N]``.
 
     ``whole_BxNx3`` (optional, same ``N``; the translation embedding's assembled shapes) is
     centred and encoded in the same encoder call as the parts (one compiled encoder instead of
-    two); its equivariant feature is ``"F_whole"`` ``[B, f, 3]``."""
-    P = centred_BxPxNx3.shape[1]
+    two); its equivariant feature is ``"F_whole"`` ``[B, f, 3]``.
+
+    With ``model.norm="batch"``, ``stats`` are the running averages (``params["stats"]``),
+    ``mask_BxP`` the parts whose points enter the batch statistics (train mode), and ``train``
+    picks batch statistics (the updated averages are returned as ``"stats"``) or the running ones."""
+    B, P = centred_BxPxNx3.shape[:2]
     x = centred_BxPxNx3
     if whole_BxNx3 is not None:
         whole = whole_BxNx3 - jnp.mean(whole_BxNx3, axis=-2, keepdims=True)
         x = jnp.concatenate([x, whole[:, None]], axis=1)
-    F, inv, contact = encode_parts(gen, x, cfg)
+    new_stats = None
+    if uses_batch_norm(cfg):
+        if stats is None:
+            raise ValueError("model.norm='batch' reads its running averages from params['stats'] "
+                             "(init_params makes them; a checkpoint of this config holds them)")
+        valid = jnp.ones((B, P), bool) if mask_BxP is None else mask_BxP.astype(bool)
+        valid = jnp.concatenate([valid, jnp.zeros((B, x.shape[1] - P), bool)], axis=1)  # whole shapes: no stats
+        flat = lambda a: a.reshape((-1,) + a.shape[2:])
+        F, inv, new_stats = encode_parts_batch_norm(gen["encoder"], stats, flat(x), flat(valid), cfg, train)
+        F, inv, contact = F.reshape((B, -1) + F.shape[1:]), inv.reshape((B, -1) + inv.shape[1:]), None
+    else:
+        F, inv, contact = encode_parts(gen, x, cfg)
     out = {"F": F[:, :P], "inv": inv[:, :P]}
+    if new_stats is not None and train:
+        out["stats"] = new_stats
     if whole_BxNx3 is not None:
         out["F_whole"] = F[:, P]
     if contact is not None:
@@ -243,7 +268,7 @@ def solve(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, config
     return refine_poses(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, **solve_settings(config))
 
 
-def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=True):
+def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=True, train=False):
     """Full forward pass: the stages of the module docstring. Returns a dict with
 
     ``rot`` ``[B, P, 3, 3]`` and ``trans`` ``[B, P, 3]`` (the pose of the raw input
@@ -257,13 +282,17 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
     ``rot_net`` / ``trans_net``. With ``model.object_pose`` (and ``refine``) the assembly is
     then moved as one by the object stage (:func:`object_pose`); the poses before it are
     ``rot_parts`` / ``trans_parts``.
+
+    ``train`` (the training objective sets it) matters only with ``model.norm="batch"``: the
+    batch norms then use the statistics of the batch's valid parts and return their updated
+    running averages as ``stats``; otherwise (evaluation, inference) they use ``params["stats"]``.
     """
     cfg = model_config(config)
     validate_inputs(parts_BxPxNx3, mask_BxP)
     mask = mask_BxP.astype(bool)
     gen = params["gen"]
     centred, centroid = centre_parts(parts_BxPxNx3, mask)
-    out = encode(gen, centred, cfg, whole_BxNx3)
+    out = encode(gen, centred, cfg, whole_BxNx3, params.get("stats"), mask, train)
     out.update(pose(gen, out["F"], out["inv"], centroid, mask, cfg), centroid=centroid)
     if refine and cfg.refine_iters:
         out.update(rot_net=out["rot"], trans_net=out["trans"])
@@ -327,7 +356,8 @@ def assemble(params, parts, mask, config):
     hashable); works inside the caller's ``jax.jit`` and ``jax.vmap`` (on CPU, pass
     ``compiler_options=jax_assembly.compiler_options()`` to your ``jax.jit`` to keep the
     speed-up this function's own compilation gets, see :mod:`jax_assembly._jit`).
-    Inference uses no statistics of other samples.
+    Inference uses no statistics of other samples (``model.norm="batch"`` uses the running
+    averages stored in ``params["stats"]``).
 
     Examples:
         >>> import jax, jax.numpy as jnp
@@ -359,6 +389,9 @@ def encode_whole(params, pts_BxNx3, config):
     """Equivariant feature ``F*`` ``[B, f, 3]`` of whole (assembled) shapes, centred first."""
     cfg = model_config(config)
     centred = pts_BxNx3 - jnp.mean(pts_BxNx3, axis=-2, keepdims=True)
+    if uses_batch_norm(cfg):  # eval mode: the running averages
+        return encode_parts_batch_norm(params["gen"]["encoder"], params["stats"], centred,
+                                       jnp.ones(centred.shape[:1], bool), cfg, False)[0]
     enc = functools.partial(encoder_apply, cfg=cfg)
     F, _ = jax.vmap(enc, in_axes=(None, 0))(params["gen"]["encoder"], centred)
     return F

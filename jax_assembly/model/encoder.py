@@ -58,27 +58,29 @@ def vn_encoder_init(key, cfg):
     }
 
 
-def vn_edge_backbone(params, pts_Nx3, cfg):
+def vn_edge_backbone(params, pts_Nx3, cfg, norm=None):
     """The three dynamic-graph edge-convolution stages of :func:`vn_encoder_apply`.
 
     Returns the per-point features ``x_Nx3x3c`` (the three stages concatenated) and the
     neighbour indices ``[idx_Nxk] * 3`` of the three graphs (on the points, then on the
-    flattened features of stages 1 and 2).
+    flattened features of stages 1 and 2). ``norm(layer_name)`` (optional) gives each layer's
+    norm mode instead of ``cfg.norm`` (a callable one: :mod:`jax_assembly.model.norm_state`).
     """
-    k, mode, eps = cfg.k, cfg.norm, cfg.norm_eps
+    k, eps = cfg.k, cfg.norm_eps
+    mode = norm or (lambda name: cfg.norm)
     x0 = pts_Nx3[:, :, None]                                             # N x 3 x 1
     idx1 = graph.knn(pts_Nx3, k)
-    e = _edge_block_apply(params["conv1"], x0, idx1, mode, eps)          # N x k x 3 x c
-    x1 = jnp.mean(vn.block_apply(params["conv2"], e, mode, vec_axis=_L, eps=eps), axis=1)  # N x 3 x c
+    e = _edge_block_apply(params["conv1"], x0, idx1, mode("conv1"), eps)          # N x k x 3 x c
+    x1 = jnp.mean(vn.block_apply(params["conv2"], e, mode("conv2"), vec_axis=_L, eps=eps), axis=1)  # N x 3 x c
     idx2 = graph.knn_vectors(x1, k)
-    e = _edge_block_apply(params["conv3"], x1, idx2, mode, eps)
-    x2 = jnp.mean(vn.block_apply(params["conv4"], e, mode, vec_axis=_L, eps=eps), axis=1)
+    e = _edge_block_apply(params["conv3"], x1, idx2, mode("conv3"), eps)
+    x2 = jnp.mean(vn.block_apply(params["conv4"], e, mode("conv4"), vec_axis=_L, eps=eps), axis=1)
     idx3 = graph.knn_vectors(x2, k)
-    x3 = jnp.mean(_edge_block_apply(params["conv5"], x2, idx3, mode, eps), axis=1)
+    x3 = jnp.mean(_edge_block_apply(params["conv5"], x2, idx3, mode("conv5"), eps), axis=1)
     return jnp.concatenate([x1, x2, x3], axis=-1), [idx1, idx2, idx3]
 
 
-def vn_encoder_apply(params, pts_Nx3, cfg):
+def vn_encoder_apply(params, pts_Nx3, cfg, norm=None):
     """VN-DGCNN on one centred part -> ``(F_fx3, inv_fx3)``.
 
     Three dynamic kNN graphs (on the points, then on the flattened features),
@@ -86,10 +88,11 @@ def vn_encoder_apply(params, pts_Nx3, cfg):
     shared-nonlinearity layer to ``feat_dim`` channels concatenated with its mean over
     points and mean-pooled (so ``F`` has ``2 * feat_dim`` channels whose halves
     coincide, as in the reference network), and a std-feature head for the invariant factor.
+    ``norm``: as in :func:`vn_edge_backbone` (the std-feature head keeps ``cfg.head_norm``).
     """
-    mode = cfg.norm
-    x, _ = vn_edge_backbone(params, pts_Nx3, cfg)                        # N x 3 x 3c
-    x = vn.block_apply(params["conv6"], x, mode, vec_axis=_L, eps=cfg.norm_eps)  # N x 3 x feat
+    mode = norm or (lambda name: cfg.norm)
+    x, _ = vn_edge_backbone(params, pts_Nx3, cfg, norm)                  # N x 3 x 3c
+    x = vn.block_apply(params["conv6"], x, mode("conv6"), vec_axis=_L, eps=cfg.norm_eps)  # N x 3 x feat
     m = vn.mean_pool(x, axis=0).T                                        # feat x 3
     F = jnp.concatenate([m, m], axis=0)                                  # mean-pool of [x, mean(x)]
     inv, _ = vn.std_feature_apply(params["std"], F, cfg.head_norm)

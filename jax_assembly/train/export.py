@@ -45,7 +45,8 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
     dest = os.path.join(root or os.path.dirname(os.path.abspath(pretrained.__file__)), name)
     if os.path.exists(dest):
         shutil.rmtree(dest)
-    save_params(os.path.join(dest, "checkpoint"), {"gen": keep}, config)
+    stats = {"stats": params["stats"]} if "stats" in params else {}   # model.norm="batch": running averages
+    save_params(os.path.join(dest, "checkpoint"), {"gen": keep, **stats}, config)
     _write_reference(dest)
     if samples is not None:
         _write_samples(dest, samples)

@@ -46,14 +46,16 @@ def take_points(pts_BxPxNx3, idx_Bxk):
     return jnp.take_along_axis(flat, idx_Bxk[..., None], axis=1)
 
 
-def generator_loss(params, batch, key, config: Config):
+def generator_loss(params, batch, key, config: Config, train: bool = True):
     """Weighted generator objective.
 
     ``params`` is the full ``{"gen", "disc"}`` tree (gradients are taken w.r.t.
     ``gen`` only by the caller); ``batch`` holds the :data:`jax_assembly.batch.BATCH_KEYS`
     (and optionally ``azimuth_free``). Returns ``(total, (terms, aux))`` where ``terms``
     maps term names to unweighted scalars and ``aux`` holds the predictions and the
-    subsampled assembled shapes the discriminator step reuses.
+    subsampled assembled shapes the discriminator step reuses. With ``model.norm="batch"``,
+    ``train`` picks the batch statistics (``aux["stats"]``: the updated running averages) or the
+    running ones (``params["stats"]``).
     """
     mcfg, w = config.model, config.loss
     pts, mask = batch["points"], batch["mask"].astype(bool)
@@ -69,7 +71,7 @@ def generator_loss(params, batch, key, config: Config):
         # the GT-assembled whole shape, subsampled to the part point count
         idx, _ = subsample_valid(k_te, mask, n, n)
         whole = take_points(gt_pts, idx)
-    out = forward(params, pts, mask, mcfg, whole_BxNx3=whole, refine=False)  # training poses the network's own
+    out = forward(params, pts, mask, mcfg, whole_BxNx3=whole, refine=False, train=train)  # the network's own poses
     R, t = out["rot"], out["trans"]
     if "azimuth_free" in batch:
         R, t = losses.best_azimuth(R, t, batch["rot"], batch["trans"], mask, batch["azimuth_free"])
@@ -79,6 +81,8 @@ def generator_loss(params, batch, key, config: Config):
                                     w.sym_tolerance, per_part=w.symmetric == "part", part_BxM=idx // n)
     pred_pts = apply_pose(R, t, pts)
     aux = {"rot": R, "trans": t}
+    if "stats" in out:
+        aux["stats"] = out["stats"]
     if mcfg.adv:
         idx, valid = subsample_valid(k_adv, mask, n, min(mcfg.disc_points, pts.shape[1] * n))
         fake, real = take_points(pred_pts, idx), take_points(gt_pts, idx)

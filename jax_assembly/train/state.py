@@ -20,7 +20,8 @@ class TrainState:
 
     ``params = {"gen": ..., "disc": ...}``; ``opt_gen`` / ``opt_disc`` are the two
     optimisers' states (the optimisers themselves are rebuilt from the config).
-    There is no normalisation state: the VN norms are stateless.
+    With ``model.norm="batch"``, ``params["stats"]`` holds the batch norms' running averages
+    (updated by the train step, trained by neither optimiser); the other norms are stateless.
     """
 
     step: jnp.ndarray

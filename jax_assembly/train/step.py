@@ -22,19 +22,23 @@ def _adv_on(config):
 
 
 def gen_step(state: TrainState, batch, config: Config):
-    """One generator update. Touches ``params["gen"]``, ``opt_gen``, ``rng`` only."""
+    """One generator update. Touches ``params["gen"]``, ``opt_gen``, ``rng`` only, and with
+    ``model.norm="batch"`` ``params["stats"]`` (the running averages of this batch's forward pass)."""
     rng, key = jax.random.split(state.rng)
     tx_gen, _ = make_optimizers(config)
 
     def loss_fn(gen):
-        return generator_loss({"gen": gen, "disc": state.params["disc"]}, batch, key, config)
+        return generator_loss({**state.params, "gen": gen}, batch, key, config)
 
     (total, (terms, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params["gen"])
     updates, opt_gen = tx_gen.update(grads, state.opt_gen, state.params["gen"])
     gen = optax.apply_updates(state.params["gen"], updates)
     metrics = {"loss": total, **{f"loss/{k}": v for k, v in terms.items()},
                "grad_norm": optax.global_norm(grads), "lr": make_schedule(config.train.lr, config)(state.step)}
-    new = state.replace(params={"gen": gen, "disc": state.params["disc"]}, opt_gen=opt_gen, rng=rng)
+    params = {**state.params, "gen": gen}
+    if "stats" in aux:
+        params["stats"] = aux["stats"]
+    new = state.replace(params=params, opt_gen=opt_gen, rng=rng)
     return new, metrics, aux
 
 
@@ -46,7 +50,7 @@ def disc_step(state: TrainState, aux, config: Config):
         state.params["disc"], aux["fake"], aux["real"], aux["valid"], config)
     updates, opt_disc = tx_disc.update(grads, state.opt_disc, state.params["disc"])
     disc = optax.apply_updates(state.params["disc"], updates)
-    new = state.replace(params={"gen": state.params["gen"], "disc": disc}, opt_disc=opt_disc)
+    new = state.replace(params={**state.params, "disc": disc}, opt_disc=opt_disc)
     return new, {"loss/disc": loss}
 
 
@@ -89,6 +93,6 @@ def _make_train_step(config: Config, mesh):
 
 @functools.partial(jit, static_argnames="config")
 def eval_loss(params, batch, key, config: Config):
-    """Generator loss terms on a batch without updating anything."""
-    total, (terms, _) = generator_loss(params, batch, key, config)
+    """Generator loss terms on a batch without updating anything (batch norms in eval mode)."""
+    total, (terms, _) = generator_loss(params, batch, key, config, train=False)
     return {"loss": total, **{f"loss/{k}": v for k, v in terms.items()}}
