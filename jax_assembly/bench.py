@@ -83,7 +83,7 @@ def _bench_train(config, B, P, reps):
     key = jax.random.PRNGKey(1)
     params = holder["s"].params
     fwd = jit(lambda p, b: generator_loss(p, b, key, config)[0])
-    grad = jit(jax.grad(lambda g, d, b: generator_loss({"gen": g, "disc": d}, b, key, config)[0]))
+    grad = jit(jax.grad(lambda g, d, b: generator_loss({**params, "gen": g, "disc": d}, b, key, config)[0]))
     jax.block_until_ready(fwd(params, batch))
     jax.block_until_ready(grad(params["gen"], params["disc"], batch))
     t_fwd = _median_time(lambda: fwd(params, batch), reps)

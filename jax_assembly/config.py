@@ -39,7 +39,8 @@ class ModelConfig:
     k: int = 20                      # neighbours per point, self included
     edge_channels: int = 21          # VN encoder: vector channels of the edge convolutions (64 // 3)
     feat_dim: int = 512              # channels of the last point-wise layer; F has 2 * feat_dim
-    norm: str = "instance_rms"       # VN norm of per-point layers (see jax_assembly.vn.norm_apply)
+    norm: str = "instance_rms"       # VN norm of per-point layers (jax_assembly.vn.norm_apply); "batch": the
+                                     # release's batch norm, running averages in params["stats"] (model.norm_state)
     norm_eps: float = 1e-5           # VN encoder: epsilon of its norm layers
     dgcnn_channels: int = 64         # baseline: scalar channels of the edge convolutions
     frame: str = "pca"               # fa encoder: "pca" (equivariant frame averaging) | "none" (raw coordinates)

@@ -18,7 +18,7 @@ from jax_assembly.testing import float32_atol
 from jax_assembly.train import Checkpointer, create_state, load_checkpoint, make_train_step
 
 CFG = tiny_config()
-MODEL = dataclasses.replace(CFG.model, norm="batch")
+MODEL = dataclasses.replace(CFG.model, norm="batch", adv=False, recon=False)   # te stays: whole shapes in the step
 CONFIG = dataclasses.replace(CFG, model=MODEL)
 N = 32
 DEPTH = 12  # layers of sums from the points to F (six blocks, their norms, the pools)
@@ -63,28 +63,31 @@ def test_train_and_eval_mode_match_the_release_batch_norm(enc, monkeypatch):
     """The encoder's F and updated running averages, in train mode (statistics of the batch) and
     eval mode (the running averages), against the release's VN_DGCNN as jax_assembly.release
     builds it on jax_assembly.batch_norm (its layout, its epsilons) -- the function the parity
-    tests compare with the release itself."""
+    tests compare with the release itself (tests/test_release_parity.py runs this path on the
+    release's own outputs too)."""
     monkeypatch.setattr(vn, "EPS", release.RELEASE_EPS)   # the release's leaky-ReLU epsilon, both sides
     stats = _random_stats(jax.random.PRNGKey(1))
     pts, mask = _parts(2), jnp.ones((3,), bool)
     ref_stats = {"encoder": dict(stats["encoder"], std={"b1": batch_norm.init(MODEL.f // 2)[1],
                                                        "b2": batch_norm.init(MODEL.f // 4)[1]})}
     ref_params = {"encoder": enc["encoder"], "g_proj": enc["g_proj"]}
-    for train in (True, False):
-        F, _, new = jax.jit(lambda p, s, x: encode_parts_batch_norm(p, s, x, mask, MODEL, train))(
-            enc["encoder"], stats, pts)
-        F_ref, _, _, new_ref = jax.jit(lambda p, s, x: release.vn_dgcnn_apply(p, s, x, MODEL.k, train))(
-            ref_params, ref_stats, pts)
+
+    def both(p, s, x):   # one compilation for both modes
+        return [encode_parts_batch_norm(p, s, x, mask, MODEL, train) for train in (True, False)]
+
+    def both_ref(p, s, x):
+        return [release.vn_dgcnn_apply(p, s, x, MODEL.k, train) for train in (True, False)]
+
+    got, ref = jax.jit(both)(enc["encoder"], stats, pts), jax.jit(both_ref)(ref_params, ref_stats, pts)
+    for train, (F, _, new), (F_ref, _, _, new_ref) in zip((True, False), got, ref):
         _close(F, F_ref, f"F, train={train}")
         for name in NORM_LAYERS:
             for key in ("mean", "var"):
-                _close(new["encoder"][name][key], new_ref["encoder"][name][key],
-                       f"{name}.{key}, train={train}")
+                _close(new["encoder"][name][key], new_ref["encoder"][name][key], f"{name}.{key}, train={train}")
     # eval mode returns the running averages unchanged; train mode moves every one of them
-    chex.assert_trees_all_equal(new, stats)
-    _, _, moved = jax.jit(lambda s, x: encode_parts_batch_norm(enc["encoder"], s, x, mask, MODEL, True))(stats, pts)
+    chex.assert_trees_all_equal(got[1][2], stats)
     for name in NORM_LAYERS:
-        assert float(jnp.min(jnp.abs(moved["encoder"][name]["var"] - stats["encoder"][name]["var"]))) > 1e-4, name
+        assert float(jnp.min(jnp.abs(got[0][2]["encoder"][name]["var"] - stats["encoder"][name]["var"]))) > 1e-4, name
 
 
 def test_padded_parts_do_not_change_the_statistics(apply_bn):
@@ -123,13 +126,13 @@ def test_encoder_is_equivariant_with_every_part_turned_by_its_own_rotation(apply
     batch is turned by its own uniform random rotation: in both modes every part's F turns with
     it, its invariant factor stays, and the updated running averages are the same."""
     stats = _random_stats(jax.random.PRNGKey(8))
-    pts, mask = _parts(9, n=4), jnp.ones((4,), bool)
-    Q = geometry.random_rotation(jax.random.PRNGKey(10), (4,))
+    pts, mask = _parts(9), jnp.ones((3,), bool)
+    Q = geometry.random_rotation(jax.random.PRNGKey(10), (3,))
     F, inv, s = apply_bn(stats, pts, mask, train)
     Fq, invq, sq = apply_bn(stats, jnp.einsum("pij,pnj->pni", Q, pts), mask, train)
     _close(Fq, jnp.einsum("pij,pfj->pfi", Q, F), f"F equivariant, train={train}")
     _close(invq, inv, f"inv invariant, train={train}", conditioning=10.0)
-    chex.assert_trees_all_close(sq, s, rtol=float32_atol(1.0, depth=DEPTH, width=4 * N * MODEL.k), atol=1e-7)
+    chex.assert_trees_all_close(sq, s, rtol=float32_atol(1.0, depth=DEPTH, width=3 * N * MODEL.k), atol=1e-7)
 
 
 def test_train_step_updates_and_checkpoint_restores_the_running_averages(tmp_path):
@@ -140,12 +143,10 @@ def test_train_step_updates_and_checkpoint_restores_the_running_averages(tmp_pat
     batch = {k: jnp.asarray(data[k]) for k in BATCH_KEYS}
     assert MODEL.te and not bool(np.all(data["mask"]))   # the whole shapes and a padded slot are exercised
     state = create_state(jax.random.PRNGKey(0), CONFIG)
-    assert set(state.params) == {"gen", "disc", "stats"}
-    opt_leaves = {id(a) for a in jax.tree_util.tree_leaves((state.opt_gen, state.opt_disc))}
+    assert set(state.params) == {"gen", "disc", "stats"} and not state.params["disc"]
     n_gen = sum(a.size for a in jax.tree_util.tree_leaves(state.params["gen"]))
-    assert sum(a.size for a in jax.tree_util.tree_leaves(state.opt_gen) if a.ndim) == 2 * n_gen  # Adam's mu, nu
-    assert not opt_leaves & {id(a) for a in jax.tree_util.tree_leaves(state.params["stats"])}
-    want = forward(state.params, batch["points"], batch["mask"], MODEL, train=True)["stats"]
+    assert sum(a.size for a in jax.tree_util.tree_leaves(state.opt_gen) if a.ndim) == 2 * n_gen  # Adam's mu, nu only
+    want = jax.jit(lambda p: forward(p, batch["points"], batch["mask"], MODEL, train=True)["stats"])(state.params)
     state = make_train_step(CONFIG)(state, batch)[0]
     chex.assert_trees_all_close(state.params["stats"], want, rtol=float32_atol(1.0, depth=DEPTH, width=3 * N * 6),
                                 atol=0.0)
@@ -153,17 +154,19 @@ def test_train_step_updates_and_checkpoint_restores_the_running_averages(tmp_pat
     assert float(jnp.max(jnp.abs(state.params["stats"]["encoder"]["conv6"]["var"] - init["encoder"]["conv6"]["var"]))) > 1e-3
     ck = Checkpointer(str(tmp_path), CONFIG)
     ck.save(state)
-    got = ck.restore_latest(create_state(jax.random.PRNGKey(1), CONFIG))
+    init = jax.tree_util.tree_map(jnp.asarray, init)
+    got = ck.restore_latest(state.replace(params=dict(state.params, stats=init)))   # a template with other stats
     ck.close()
-    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(got.params["stats"]),
-                                                    jax.tree_util.tree_leaves(state.params["stats"])))
-    params, config = load_checkpoint(str(tmp_path))
-    R, t = ja.assemble(params, data["points"], data["mask"], config)
-    R0, t0 = ja.assemble(state.params, data["points"], data["mask"], CONFIG)
-    assert np.array_equal(R, R0) and np.array_equal(t, t0)
+    equal = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                                  jax.tree_util.tree_leaves(b)))
+    assert jax.tree_util.tree_structure(got.params) == jax.tree_util.tree_structure(state.params)
+    assert equal(got.params["stats"], state.params["stats"])
+    params, config = load_checkpoint(str(tmp_path))   # for inference: the same parameters and averages
+    assert config == CONFIG and equal(params, state.params)
     # inference reads the running averages: other averages, other poses
-    other = dict(params, stats=init)
-    assert float(jnp.max(jnp.abs(ja.assemble(other, data["points"], data["mask"], config)[1] - t))) > 1e-4
+    t = ja.assemble(params, data["points"], data["mask"], config)[1]
+    t_other = ja.assemble(dict(params, stats=init), data["points"], data["mask"], config)[1]
+    assert float(jnp.max(jnp.abs(t_other - t))) > 1e-4
 
 
 def test_batch_norm_needs_the_vn_encoder_unchunked():

@@ -313,6 +313,26 @@ def test_vn_dgcnn_is_this_projects_encoder(monkeypatch):
     run_parity64("vn_dgcnn_no_bn", fn, p, *_dgcnn_io(), depth=40, width=63)
 
 
+def test_vn_dgcnn_with_batch_norm_is_this_projects_encoder(monkeypatch):
+    """The release's VN_DGCNN with its batch norms, against this project's encoder with
+    ``model.norm="batch"`` (the model's own path, :mod:`jax_assembly.model.norm_state`, in its
+    channels-last layout): ``F`` and the six per-point layers' running averages in train mode
+    (statistics of the batch), ``F`` in eval mode (the running averages). The std-feature head
+    keeps ``model.head_norm`` here, so ``G`` is not compared."""
+    from jax_assembly.model.norm_state import encode_parts_batch_norm
+    e = _entry("vn_dgcnn")
+    p, s = _convert("vn_dgcnn", "VN_DGCNN")
+    cfg = ModelConfig(encoder="vn", k=e["meta"]["k"], edge_channels=21, feat_dim=e["meta"]["feat_dim"], norm="batch")
+    monkeypatch.setattr(vn, "EPS", release.RELEASE_EPS)
+
+    def fn(train, pts):
+        F, _, new = encode_parts_batch_norm(p["encoder"], s, pts, jnp.ones(pts.shape[:1], bool), cfg, train)
+        return [F], new
+
+    run_parity("vn_dgcnn", fn, *_dgcnn_io(), grad_inputs=(), stats_map=_stats_map("VN_DGCNN"), depth=40, width=63,
+               conditioning=_bn_conditioning(s))
+
+
 # ----------------------------------------------------------------------------- heads
 def test_ori_regressor():
     """Ori_Regressor from the MLP pose head's parameter tree (the converted weights have its
