@@ -31,6 +31,8 @@ RUNS = [
     ("recipe_table", "ablations/recipe_table.py", []),
     ("plot_wallclock", "mating/plot_wallclock.py",
      ["{tmp}/curves.png", "shipped=docs/results/shipped/mating/mating_24k.metrics.jsonl"]),
+    ("release_probe_plot", "release/probe.py", ["--plot", "docs/results/release/probe_release.json",
+                                                "docs/results/release/probe_paper_bn.json", "--png", "{tmp}/probe.png"]),
     ("neighbor_max_ab", "performance/neighbor_max_ab.py", ["--points", "16", "--k", "4", "--channels", "4",
                                                            "--batch", "2", "--reps", "1"]),
 ]
@@ -136,6 +138,8 @@ def test_plot_and_ab(runs):
     results, tmp = runs
     assert results["plot_wallclock"]["code"] == 0, results["plot_wallclock"]["stdout"][-2000:]
     assert (tmp / "curves.png").stat().st_size > 1000
+    assert results["release_probe_plot"]["code"] == 0, results["release_probe_plot"]["stdout"][-2000:]
+    assert (tmp / "probe.png").stat().st_size > 1000
     r = results["neighbor_max_ab"]
     assert r["code"] == 0, r["stdout"][-2000:]
     doc = json.loads(r["stdout"].strip().splitlines()[-1])

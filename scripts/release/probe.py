@@ -262,12 +262,20 @@ def plot(paths, png):
         with open(p) as f:
             r = json.load(f)
         label = {"release": "release network (port)", "paper": "paper preset here"}[r["net"]]
+        label += f", {r['steps_done']} of a {r['steps']}-step schedule"
         label += "".join(f", {s}" for s in r["sets"])
         loss = np.asarray(r["curve"]["rot"])
         w = min(10, len(loss))
         smooth = np.convolve(loss, np.ones(w) / w, mode="valid")
         a.plot(np.arange(w, len(loss) + 1), smooth, color=f"C{i}", label=label)
         b.plot([e["step"] for e in r["evals"]], [e["gd"] for e in r["evals"]], "o-", color=f"C{i}", label=label)
+    ref = os.path.join(REPO, "docs", "results", "probe", "probe_n512.metrics.jsonl")
+    if os.path.isfile(ref):   # the probe's own recipe run (its 1000-step schedule), 25-step means
+        with open(ref) as f:
+            recs = [json.loads(line) for line in f]
+        recs = [r for r in recs if r["split"] == "train" and r["step"] <= 200]
+        a.plot([r["step"] for r in recs], [r["loss/rot"] for r in recs], "k--", lw=1,
+               label="the probe's recipe (1000-step schedule), 25-step mean")
     a.set_xlabel("step")
     a.set_ylabel("training rotation loss (rad, 10-step mean)")
     b.set_xlabel("step")
