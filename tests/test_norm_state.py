@@ -170,7 +170,7 @@ def test_train_step_updates_and_checkpoint_restores_the_running_averages(tmp_pat
 
 
 def test_batch_norm_needs_the_vn_encoder_unchunked():
-    for bad in (dict(encoder="fa"), dict(encoder_chunk=2)):
+    for bad in (dict(encoder="fa"), dict(encoder_chunk=2), dict(object_pose=True)):
         with pytest.raises(ValueError, match="norm='batch'"):
             init_params(jax.random.PRNGKey(0), dataclasses.replace(MODEL, **bad))
     params = init_params(jax.random.PRNGKey(0), MODEL)

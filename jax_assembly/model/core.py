@@ -62,6 +62,9 @@ def _check_sections(cfg):
     if uses_batch_norm(cfg) and (cfg.encoder != "vn" or cfg.encoder_chunk):
         raise ValueError("model.norm='batch' batch-normalises the VN encoder over the whole batch: it needs "
                          f"encoder='vn' and encoder_chunk=0 (got {cfg.encoder!r}, {cfg.encoder_chunk})")
+    if uses_batch_norm(cfg) and cfg.object_pose:
+        raise ValueError("model.norm='batch' keeps running averages for the first stage only: the object stage "
+                         "(model.object_pose) needs a stateless model.norm")
     # pose head
     if cfg.corr_residual and not cfg.corr:
         raise ValueError("model.corr_residual=True adds the part correlation to F_i, but model.corr is False "
