@@ -32,7 +32,8 @@ RUNS = [
     ("plot_wallclock", "mating/plot_wallclock.py",
      ["{tmp}/curves.png", "shipped=docs/results/shipped/mating/mating_24k.metrics.jsonl"]),
     ("release_probe_plot", "release/probe.py", ["--plot", "docs/results/release/probe_release.json",
-                                                "docs/results/release/probe_paper_bn.json", "--png", "{tmp}/probe.png"]),
+                                                "docs/results/release/probe_paper_bn.json",
+                                                "docs/results/release/probe_release_120.json", "--png", "{tmp}/probe.png"]),
     ("neighbor_max_ab", "performance/neighbor_max_ab.py", ["--points", "16", "--k", "4", "--channels", "4",
                                                            "--batch", "2", "--reps", "1"]),
 ]
