@@ -101,8 +101,14 @@ def neighbor_max(y_NxC, idx_Nxk):
 
 def _neighbor_max_fwd(y_NxC, idx_Nxk):
     g = jnp.take(y_NxC, idx_Nxk, axis=0)                                 # N x k x C
-    src_NxC = jnp.take_along_axis(idx_Nxk, jnp.argmax(g, axis=1), axis=1)
-    return jnp.max(g, axis=1), (src_NxC, y_NxC.shape[0])
+    m_NxC = jnp.max(g, axis=1)
+    # the first maximal neighbour, as argmax picks it, but as two plain reductions: XLA:CPU
+    # fuses argmax's (value, index) reduce with the gather into one slow loop (measured 1.5x
+    # slower gradient of the frame-averaged encoder, whose four branches share idx)
+    k = idx_Nxk.shape[1]
+    first_NxC = jnp.min(jnp.where(g == m_NxC[:, None], jnp.arange(k, dtype=idx_Nxk.dtype)[:, None], k), axis=1)
+    src_NxC = jnp.take_along_axis(idx_Nxk, first_NxC, axis=1)
+    return m_NxC, (src_NxC, y_NxC.shape[0])
 
 
 def _neighbor_max_bwd(res, dout_NxC):

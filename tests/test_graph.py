@@ -105,3 +105,22 @@ def test_neighbor_max_value_and_gradient_match_the_gather_then_max():
     g_got = jax.jit(jax.grad(lambda y: jnp.sum(jnp.sin(got(y)) * w)))(y)
     np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_ref), atol=1e-6)
     assert float(jnp.abs(g_ref).sum()) > 0
+
+
+def test_neighbor_max_ties_go_to_the_first_neighbour_also_under_a_shared_graph_vmap():
+    # hand-made: point 0's neighbours (2, 1, 3) hold the values (5, 5, 1) in channel 0, (0, 7, 7) in channel 1;
+    # the first maximal neighbour in idx order takes the gradient: point 2 in channel 0, point 1 in channel 1
+    y = jnp.array([[0.0, 0.0], [5.0, 7.0], [5.0, 0.0], [1.0, 7.0]])
+    idx = jnp.array([[2, 1, 3], [0, 0, 0], [0, 0, 0], [0, 0, 0]], jnp.int32)
+    g = jax.grad(lambda y: jnp.sum(graph.neighbor_max(y, idx)[0] * jnp.array([1.0, 10.0])))(y)
+    want = np.zeros((4, 2), np.float32)
+    want[2, 0], want[1, 1] = 1.0, 10.0
+    np.testing.assert_array_equal(np.asarray(g), want)
+    # four feature sets on one graph (the frame-averaged encoder's branches): same as each alone
+    ys = jax.random.normal(jax.random.PRNGKey(3), (4, 30, 6))
+    idx = graph.knn(jax.random.normal(jax.random.PRNGKey(4), (30, 3)), 5)
+    w = jax.random.normal(jax.random.PRNGKey(5), (4, 30, 6))
+    loss = lambda op: lambda ys: jnp.sum(jnp.cos(jax.vmap(op, in_axes=(0, None))(ys, idx)) * w)
+    plain = lambda y, i: jnp.max(graph.gather_neighbors(y, i), axis=1)
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(loss(graph.neighbor_max)))(ys)),
+                               np.asarray(jax.grad(loss(plain))(ys)), atol=1e-6)
