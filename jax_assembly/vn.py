@@ -48,7 +48,7 @@ __all__ = [
     "linear_init", "linear_apply",
     "leaky_relu_init", "leaky_relu_apply", "directional_leaky_relu",
     "norm_init", "norm_apply",
-    "block_init", "block_apply",
+    "block_init", "block_apply", "block_mean_apply",
     "mean_pool", "max_pool_init", "max_pool_apply",
     "std_feature_init", "std_feature_apply",
     "invariant_norms",
@@ -237,6 +237,46 @@ def block_apply(params, x_xCx3, norm_mode="instance", mask=None, negative_slope=
         y = norm_apply(params["norm"], y, norm_mode, mask, vec_axis, eps)
     d = _mix(params["dir"]["w"], x_xCx3, vec_axis)
     return directional_leaky_relu(y, d, negative_slope, vec_axis)
+
+
+def block_mean_apply(params, x_NxCx3, norm_mode="instance", negative_slope=0.2, vec_axis=-1, eps=1e-5):
+    """``mean_n block_apply(params, x)[n]`` over the points ``n`` of ``x_NxCx3`` (one leading axis)
+    -> ``[c_out, 3]`` (``[3, c_out]`` for ``vec_axis=-2``), without the ``N x c_out`` vectors.
+
+    With a shared direction (``block_init(share=True)``) and a norm that only rescales channels
+    (``'instance_rms'``, ``'none'``, or no norm), the block's output at point ``n`` is
+    ``s * W x_n - (1 - slope) * min(s * <W x_n, d_n>, 0) / (|d_n|^2 + eps) * d_n`` with the
+    per-channel scale ``s``, so its mean over the points is
+
+    * ``s * W mean_n(x_n)`` (a linear map of the mean),
+    * minus ``(1 - slope) / N`` times ``sum_n c_n d_n``: the scalars ``c_n`` are ``N x c_out``
+      (``<W x_n, d_n> = W (x_n^T d_n)``), and ``s`` needs only the ``c_in x c_in`` second moment
+      of ``x`` (``mean_n |W x_n|^2 = w S w^T``).
+
+    The same function as :func:`block_apply` then the mean, with ``3x`` fewer values to compute
+    and store; any other configuration falls back to exactly that composition.
+    """
+    chan = _chan_axis(vec_axis)
+    w, u = params["lin"]["w"], params["dir"]["w"]
+    has_norm = "norm" in params and norm_mode != "none"
+    fast = x_NxCx3.ndim == 3 and u.shape[0] == 1 and (not has_norm or norm_mode == "instance_rms")
+    if not fast:
+        return jnp.mean(block_apply(params, x_NxCx3, norm_mode, None, negative_slope, vec_axis, eps), axis=0)
+    _check_vn(x_NxCx3, w.shape[1], vec_axis=vec_axis)
+    x = x_NxCx3 if vec_axis == -2 else jnp.swapaxes(x_NxCx3, -1, -2)    # N x 3 x C
+    n = x.shape[0]
+    d = matmul_last(x, u)[..., 0]                                        # N x 3 shared directions
+    p = jnp.einsum("nv,nvc->nc", d, x)                                   # x_n^T d_n: N x C
+    if has_norm:
+        x2 = x.reshape(-1, x.shape[-1])
+        S = (x2.T @ x2) / n                                              # C x C second moment
+        scale = params["norm"]["gamma"] * jax.lax.rsqrt(jnp.sum((w @ S) * w, axis=1) + eps)
+    else:
+        scale = jnp.ones((w.shape[0],), x.dtype)
+    t = matmul_last(p, w) * scale                                        # <s W x_n, d_n>: N x O
+    coef = jnp.minimum(t, 0.0) / (jnp.sum(d * d, axis=-1, keepdims=True) + EPS)
+    out = matmul_last(jnp.mean(x, axis=0), w) * scale - (1.0 - negative_slope) / n * (d.T @ coef)  # 3 x O
+    return out if vec_axis == -2 else out.T
 
 
 # ----------------------------------------------------------------------------- pooling

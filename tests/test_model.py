@@ -453,6 +453,41 @@ FA = dataclasses.replace(TINY, encoder="fa", fa_channels=8, fa_width=16, corr=Fa
                          head_trans="vector", recon=False, adv=False, te=False)
 
 
+def _reference_fa_branches(enc, pts, cfg):
+    """The frame-averaged network written one branch at a time, with the plain gather-then-max."""
+    frames, scale = E._frames(cfg, pts)
+    idx = graph.knn(pts, cfg.k)
+
+    def edge(p, h):
+        hj_minus_hi = graph.gather_neighbors(h, idx) - h[:, None]
+        y = hj_minus_hi @ p["nbr"]["w"] + (h @ p["ctr"]["w"] + p["ctr"]["b"])[:, None]
+        return E._layer_norm(jnp.max(jax.nn.leaky_relu(y, 0.2), axis=1), p["ln"])
+
+    def branch(frame):
+        X = pts @ frame / scale
+        h1 = edge(enc["edge1"], X)
+        h2 = edge(enc["edge2"], h1)
+        h = jax.nn.leaky_relu(E._layer_norm(jnp.concatenate([X, h1, h2], -1) @ enc["point"]["w"], enc["point"]), 0.2)
+        g_ = jnp.concatenate([jnp.max(h, 0), jnp.mean(h, 0), jnp.log(scale)[None]])
+        F = (g_ @ enc["to_F"]["w"] + enc["to_F"]["b"]).reshape(cfg.f, 3) @ frame.T * scale
+        return F, (g_ @ enc["to_inv"]["w"] + enc["to_inv"]["b"]).reshape(cfg.f, 3), g_ @ enc["score"]["w"][:, 0]
+    F, inv, score = zip(*[branch(fr) for fr in frames])
+    return jnp.stack(F), jnp.stack(inv), jnp.stack(score) + enc["score"]["b"][0]
+
+
+def test_frame_averaged_branches_equal_the_one_branch_at_a_time_reference():
+    # the encoder runs the four branches side by side in each point's row (one gather per layer)
+    cfg = dataclasses.replace(FA, k=5)
+    enc = ja.init_params(jax.random.PRNGKey(5), cfg)["gen"]["encoder"]
+    pts = jax.random.normal(jax.random.PRNGKey(6), (48, 3)) * jnp.array([0.3, 0.2, 0.1])
+    pts = pts - pts.mean(0)
+    got = jax.jit(lambda x: E.fa_encoder_branches(enc, x, cfg)[:3])(pts)
+    want = _reference_fa_branches(enc, pts, cfg)
+    for a, b, what in zip(got, want, ("F_d", "inv_d", "score_d")):
+        _close(a, b, width=cfg.fa_width * 2 + 1, what=what)
+    assert float(jnp.std(want[2])) > 0  # the branches differ
+
+
 def _d2_symmetric_part(seed, n=16):
     """A centred anisotropic cloud that the three half turns about its axes map onto itself
     (``4 n`` points), turned by a random rotation: what a box or a cylinder looks like."""

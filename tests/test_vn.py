@@ -218,3 +218,27 @@ def test_channel_mixing_custom_gradient_matches_autodiff():
     ref = jax.grad(lambda x, w: jnp.sum((x @ w.T) * dy), (0, 1))(x, w)
     for a, b in zip(got, ref):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)
+
+
+@pytest.mark.parametrize("mode,share,vec_axis", [("instance_rms", True, -2), ("instance_rms", True, -1), ("none", True, -2),
+                                                 ("instance", True, -2), ("instance_rms", False, -2)])
+def test_block_mean_equals_the_mean_of_the_block(mode, share, vec_axis):
+    # float64: the factored mean (fast path: shared direction, rescaling norm) and the fallback both
+    # equal block_apply then the mean over points, in value and in gradient (inputs and parameters)
+    with jax.enable_x64(True):
+        p = jax.tree_util.tree_map(lambda a: a.astype(jnp.float64), vn.block_init(_params(3), 7, 11, share=share))
+        p["norm"]["gamma"] = p["norm"]["gamma"] * 1.7
+        x = jax.random.normal(jax.random.PRNGKey(4), (40, 7, 3), jnp.float64)
+        if vec_axis == -2:
+            x = jnp.swapaxes(x, -1, -2)
+        ref = lambda p, x: jnp.mean(vn.block_apply(p, x, mode, vec_axis=vec_axis), axis=0)
+        got = lambda p, x: vn.block_mean_apply(p, x, mode, vec_axis=vec_axis)
+        np.testing.assert_allclose(np.asarray(got(p, x)), np.asarray(ref(p, x)), rtol=0, atol=1e-13)
+        loss = lambda f: lambda p, x: jnp.sum(jnp.sin(3.0 * f(p, x)))
+        g_ref, g_got = jax.grad(loss(ref), (0, 1))(p, x), jax.grad(loss(got), (0, 1))(p, x)
+        for a, b in zip(jax.tree_util.tree_leaves(g_got), jax.tree_util.tree_leaves(g_ref)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
+        assert float(jnp.abs(ref(p, x)).max()) > 1e-2
+        # the factored form is what runs on the fast path: the N x 11 x 3 block output is never built
+        hlo = jax.jit(got).lower(p, x).as_text()
+        assert ("40x11x3" in hlo or "40x3x11" in hlo) == (mode == "instance" or not share)

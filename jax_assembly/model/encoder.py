@@ -89,8 +89,7 @@ def vn_encoder_apply(params, pts_Nx3, cfg):
     """
     mode = cfg.norm
     x, _ = vn_edge_backbone(params, pts_Nx3, cfg)                        # N x 3 x 3c
-    x = vn.block_apply(params["conv6"], x, mode, vec_axis=_L, eps=cfg.norm_eps)  # N x 3 x feat
-    m = vn.mean_pool(x, axis=0).T                                        # feat x 3
+    m = vn.block_mean_apply(params["conv6"], x, mode, vec_axis=_L, eps=cfg.norm_eps).T  # feat x 3: the mean over points
     F = jnp.concatenate([m, m], axis=0)                                  # mean-pool of [x, mean(x)]
     inv, _ = vn.std_feature_apply(params["std"], F, cfg.head_norm)
     return F, inv
@@ -194,13 +193,18 @@ def _fa_edge_init(key, c_in, c_out):
             "ln": _layer_norm_init(c_out)}
 
 
-def _fa_edge_apply(p, h_NxC, idx_Nxk):
-    """EdgeConv ``max_j leaky(A (h_j - h_i) + B h_i + b)`` with both maps applied before the
-    gather; the leaky ReLU is monotone, so it is applied after the max over neighbours
-    (:func:`jax_assembly.graph.neighbor_max`, whose gradient is one small scatter)."""
-    y = _dense(h_NxC, p["nbr"]["w"])
-    z = _dense(h_NxC, p["ctr"]["w"]) + p["ctr"]["b"]
-    return _layer_norm(jax.nn.leaky_relu(graph.neighbor_max(y, idx_Nxk) + (z - y), 0.2), p["ln"])
+def _fa_edge_apply(p, h_NxDxC, idx_Nxk):
+    """EdgeConv ``max_j leaky(A (h_j - h_i) + B h_i + b)`` of every branch ``d`` on the shared graph,
+    with both maps applied before the gather; the leaky ReLU is monotone, so it is applied after
+    the max over neighbours (:func:`jax_assembly.graph.neighbor_max`, whose gradient is one small
+    scatter). The branches sit inside each point's row, so the gather moves contiguous rows of
+    ``D * C`` values (a gather vmapped over the branches moved ``D`` strided pieces per neighbour,
+    measured several times slower on CPU)."""
+    n, D = h_NxDxC.shape[:2]
+    y = _dense(h_NxDxC, p["nbr"]["w"])                                   # N x D x C'
+    z = _dense(h_NxDxC, p["ctr"]["w"]) + p["ctr"]["b"]
+    m = graph.neighbor_max(y.reshape(n, -1), idx_Nxk).reshape(y.shape)
+    return _layer_norm(jax.nn.leaky_relu(m + (z - y), 0.2), p["ln"])
 
 
 def _frames(cfg, pts_Nx3):
@@ -232,15 +236,18 @@ def fa_encoder_init(key, cfg):
     return params
 
 
-def _fa_branch(params, X_Nx3, idx_Nxk, log_scale):
-    """The point network on one branch's frame coordinates -> ``(pooled [2 w + 1], contact logits
-    [N] or None)``."""
-    h1 = _fa_edge_apply(params["edge1"], X_Nx3, idx_Nxk)
+def _fa_branches(params, X_NxDx3, idx_Nxk, log_scale):
+    """The point network on every branch's frame coordinates -> ``(pooled [D, 2 w + 1], contact
+    logits [D, N] or None)``; the branches are independent (the same network on each)."""
+    h1 = _fa_edge_apply(params["edge1"], X_NxDx3, idx_Nxk)
     h2 = _fa_edge_apply(params["edge2"], h1, idx_Nxk)
     p = params["point"]
-    h = jax.nn.leaky_relu(_layer_norm(_dense(jnp.concatenate([X_Nx3, h1, h2], -1), p["w"]), p), 0.2)
-    pooled = jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), log_scale[None]])
-    return pooled, (contact_head_apply(params["contact"], h, pooled) if "contact" in params else None)
+    h = jax.nn.leaky_relu(_layer_norm(_dense(jnp.concatenate([X_NxDx3, h1, h2], -1), p["w"]), p), 0.2)  # N x D x w
+    D = h.shape[1]
+    pooled = jnp.concatenate([jnp.max(h, axis=0), jnp.mean(h, axis=0), jnp.broadcast_to(log_scale, (D, 1))], -1)
+    if "contact" not in params:
+        return pooled, None
+    return pooled, jax.vmap(contact_head_apply, in_axes=(None, 1, 0))(params["contact"], h, pooled)
 
 
 def fa_encoder_branches(params, pts_Nx3, cfg):
@@ -256,8 +263,8 @@ def fa_encoder_branches(params, pts_Nx3, cfg):
     """
     frames, scale = _frames(cfg, pts_Nx3)
     idx = graph.knn(jax.lax.stop_gradient(pts_Nx3), cfg.k)
-    X = jnp.einsum("ni,dij->dnj", pts_Nx3, frames) / scale                  # D x N x 3
-    g, contact = jax.vmap(_fa_branch, in_axes=(None, 0, None, None))(params, X, idx, jnp.log(scale))
+    X = jnp.einsum("ni,dij->ndj", pts_Nx3, frames) / scale                  # N x D x 3
+    g, contact = _fa_branches(params, X, idx, jnp.log(scale))
     f = cfg.f
     F_d = (g @ params["to_F"]["w"] + params["to_F"]["b"]).reshape(-1, f, 3)
     F_d = jnp.einsum("dfk,dik->dfi", F_d, frames) * scale                   # rotate back: W(g) @ E_d.T

@@ -74,8 +74,9 @@ def main(argv=None):
             holder["s"], m = compiled(holder["s"], batch)
             return m
     else:
+        from jax_assembly.model.core import _assemble_batched, model_config
         params = ja.init_params(jax.random.PRNGKey(0), config)
-        compiled = None
+        compiled = _assemble_batched.lower(params, batch["points"], batch["mask"], model_config(config)).compile()
 
         def call():
             return ja.assemble(params, batch["points"], batch["mask"], config)
