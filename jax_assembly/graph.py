@@ -51,8 +51,13 @@ def knn_vectors(x_NxCx3, k, mask_N=None):
 
 
 def gather_neighbors(x_Nx___, idx_Nxk):
-    """``x[idx]``: ``[N, k, ...]`` neighbour features."""
-    return jnp.take(x_Nx___, idx_Nxk, axis=0)
+    """``x[idx]``: ``[N, k, ...]`` neighbour features.
+
+    The indices must lie in ``[0, N)`` (as :func:`knn`'s do). The gather clamps them
+    (``mode="clip"``) instead of jnp.take's default bounds check with a NaN fill, a compare and
+    select per gathered element that kept XLA:CPU from running the gather as plain copies
+    (measured: the frame-averaged encoder's forward 2x faster)."""
+    return jnp.take(x_Nx___, idx_Nxk, axis=0, mode="clip")
 
 
 def edge_features(x_NxCx3, idx_Nxk):
@@ -96,11 +101,11 @@ def neighbor_max(y_NxC, idx_Nxk):
     For a monotone ``act``, ``max_j act(y_j + b) = act(max_j y_j + b)``, which is how the
     EdgeConv layers use it. At exact ties the first neighbour in ``idx`` takes the gradient.
     """
-    return jnp.max(jnp.take(y_NxC, idx_Nxk, axis=0), axis=1)
+    return jnp.max(gather_neighbors(y_NxC, idx_Nxk), axis=1)
 
 
 def _neighbor_max_fwd(y_NxC, idx_Nxk):
-    g = jnp.take(y_NxC, idx_Nxk, axis=0)                                 # N x k x C
+    g = gather_neighbors(y_NxC, idx_Nxk)                                 # N x k x C
     m_NxC = jnp.max(g, axis=1)
     # the first maximal neighbour, as argmax picks it, but as two plain reductions: XLA:CPU
     # fuses argmax's (value, index) reduce with the gather into one slow loop (measured 1.5x

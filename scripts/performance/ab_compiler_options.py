@@ -1,0 +1,80 @@
+#!/usr/bin/env python3
+"""A/B of XLA:CPU compiler options on bin/bench's training step and ``ja.assemble``: every variant
+compiled in one process, calls interleaved (so all see the same machine load), medians of the wall
+time and of this process's CPU time (less sensitive to other jobs on a shared machine).
+
+    python scripts/performance/ab_compiler_options.py [--preset mating_paper] [--objects 4] [--parts 8] [--reps 5]
+        [--what train assemble] [--out ab.json]
+
+Variants: ``dot`` (YNNPACK for matrix products only: jax_assembly._jit's default), ``none`` (no
+YNNPACK fusions: XLA's own kernels for everything).
+"""
+import argparse
+import dataclasses
+import json
+import time
+
+import jax
+import numpy as np
+
+from jax_assembly.bench import _synthetic_batch
+from jax_assembly.presets import get
+from jax_assembly.train import create_state
+from jax_assembly.train.step import train_step
+
+VARIANTS = {"dot": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+            "none": {"xla_cpu_experimental_ynn_fusion_type": ""}}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="mating_paper")
+    ap.add_argument("--objects", type=int, default=4)
+    ap.add_argument("--parts", type=int, default=8)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--what", nargs="+", default=["train", "assemble"])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    base = get(args.preset)
+    config = dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=args.parts, num_points=512))
+    B, P = args.objects, args.parts
+    batch = jax.device_put(_synthetic_batch(B, P, 512))
+    one = jax.device_put(_synthetic_batch(1, P, 512))
+    calls = {}
+    for name, opts in VARIANTS.items():
+        if "train" in args.what:
+            state = create_state(jax.random.PRNGKey(0), config)
+            step = jax.jit(lambda s, b: train_step(s, b, config), compiler_options=opts).lower(state, batch).compile()
+            holder = {"s": state}
+
+            def call(step=step, holder=holder):
+                holder["s"], m = step(holder["s"], batch)
+                return m
+            calls[f"train/{name}"] = call
+        if "assemble" in args.what:
+            from jax_assembly.model.core import forward, model_config
+            params = create_state(jax.random.PRNGKey(0), config).params
+            cfg = model_config(config)
+            fwd = jax.jit(lambda p, x, m: forward(p, x, m, cfg)["rot"], compiler_options=opts).lower(
+                params, one["points"], one["mask"]).compile()
+            calls[f"assemble/{name}"] = lambda fwd=fwd, params=params: fwd(params, one["points"], one["mask"])
+    for c in calls.values():
+        jax.block_until_ready(c())
+    wall = {n: [] for n in calls}
+    cpu = {n: [] for n in calls}
+    for _ in range(args.reps):
+        for n, c in calls.items():
+            t, p = time.perf_counter(), time.process_time()
+            jax.block_until_ready(c())
+            wall[n].append(time.perf_counter() - t)
+            cpu[n].append(time.process_time() - p)
+    res = {n: {"wall_ms": 1000 * float(np.median(wall[n])), "cpu_ms": 1000 * float(np.median(cpu[n]))} for n in calls}
+    for n, r in res.items():
+        print(f"{n:20s} wall {r['wall_ms']:9.1f} ms   cpu {r['cpu_ms']:9.1f} ms")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"args": vars(args), "results": res}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

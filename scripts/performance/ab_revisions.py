@@ -1,0 +1,111 @@
+#!/usr/bin/env python3
+"""A/B of this checkout against an earlier commit, in one process: bin/bench's training step
+(and the forward pass of ``ja.assemble``) of both, calls interleaved so that both see the same
+machine load; medians of the wall time and of this process's CPU time (the latter is less
+sensitive to other jobs on a shared machine).
+
+    python scripts/performance/ab_revisions.py REV [--preset mating_paper] [--objects 4] [--parts 8]
+        [--reps 5] [--what train assemble] [--out ab.json]
+
+The package at ``REV`` (``git archive``) is imported under another name next to the checkout's,
+which works because the package's training path imports itself only relatively.
+"""
+import argparse
+import dataclasses
+import importlib
+import io
+import json
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _import_revision(rev):
+    tmp = tempfile.mkdtemp(prefix="ab_rev_")
+    data = subprocess.run(["git", "-C", ROOT, "archive", rev, "jax_assembly"], capture_output=True, check=True).stdout
+    tarfile.open(fileobj=io.BytesIO(data)).extractall(tmp, filter="data")
+    name = "jax_assembly_" + "".join(ch for ch in rev if ch.isalnum())
+    os.rename(os.path.join(tmp, "jax_assembly"), os.path.join(tmp, name))
+    sys.path.insert(0, tmp)
+    return name
+
+
+def _calls(pkg, preset, B, P, what):
+    presets = importlib.import_module(pkg + ".presets")
+    bench = importlib.import_module(pkg + ".bench")
+    train = importlib.import_module(pkg + ".train")
+    step_mod = importlib.import_module(pkg + ".train.step")
+    core = importlib.import_module(pkg + ".model.core")
+    jit = importlib.import_module(pkg + "._jit").jit
+    base = presets.get(preset)
+    config = dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=P, num_points=512))
+    out = {}
+    if "train" in what:
+        batch = jax.device_put(bench._synthetic_batch(B, P, 512))
+        state = train.create_state(jax.random.PRNGKey(0), config)
+        step = jit(lambda s, b: step_mod.train_step(s, b, config), donate_argnums=0).lower(state, batch).compile()
+        holder = {"s": state}
+
+        def train_call():
+            holder["s"], m = step(holder["s"], batch)
+            return m
+        out["train"] = train_call
+    if "assemble" in what:
+        one = jax.device_put(bench._synthetic_batch(1, P, 512))
+        params = train.create_state(jax.random.PRNGKey(0), config).params
+        cfg = core.model_config(config)
+        fwd = jit(lambda p, x, m: (lambda o: (o["rot"], o["trans"]))(core.forward(p, x, m, cfg))).lower(
+            params, one["points"], one["mask"]).compile()
+        out["assemble"] = lambda: fwd(params, one["points"], one["mask"])
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("rev", help="the earlier commit (the 'base' side)")
+    ap.add_argument("--preset", default="mating_paper")
+    ap.add_argument("--objects", type=int, default=4)
+    ap.add_argument("--parts", type=int, default=8)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--what", nargs="+", default=["train", "assemble"])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    sys.path.insert(0, ROOT)
+    sides = {"base": _import_revision(args.rev), "head": "jax_assembly"}
+    calls = {}
+    for side, pkg in sides.items():
+        for what, c in _calls(pkg, args.preset, args.objects, args.parts, args.what).items():
+            calls[f"{what}/{side}"] = c
+    for c in calls.values():
+        jax.block_until_ready(c())
+    wall = {n: [] for n in calls}
+    cpu = {n: [] for n in calls}
+    for _ in range(args.reps):
+        for n, c in calls.items():
+            t, p = time.perf_counter(), time.process_time()
+            jax.block_until_ready(c())
+            wall[n].append(time.perf_counter() - t)
+            cpu[n].append(time.process_time() - p)
+    res = {n: {"wall_ms": 1000 * float(np.median(wall[n])), "cpu_ms": 1000 * float(np.median(cpu[n]))} for n in calls}
+    for n, r in res.items():
+        print(f"{n:16s} wall {r['wall_ms']:9.1f} ms   cpu {r['cpu_ms']:9.1f} ms")
+    for what in args.what:
+        b, h = res[f"{what}/base"], res[f"{what}/head"]
+        print(f"{what}: base/head wall {b['wall_ms'] / h['wall_ms']:.2f}x, cpu {b['cpu_ms'] / h['cpu_ms']:.2f}x")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"rev": args.rev, "head": subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True,
+                                                                 text=True).stdout.strip(),
+                       "args": vars(args), "results": res}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
