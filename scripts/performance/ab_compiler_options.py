@@ -17,13 +17,23 @@ import time
 import jax
 import numpy as np
 
-from jax_assembly.bench import _synthetic_batch
+from jax_assembly.model import forward, model_config
 from jax_assembly.presets import get
 from jax_assembly.train import create_state
 from jax_assembly.train.step import train_step
 
 VARIANTS = {"dot": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
             "none": {"xla_cpu_experimental_ynn_fusion_type": ""}}
+
+
+def synthetic_batch(B, P, N, seed=0):
+    """Random parts in the batch contract (as bin/bench's; speed does not depend on the values)."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(seed)
+    pts = (rng.normal(size=(B, P, N, 3)) * [0.15, 0.1, 0.05]).astype(np.float32)
+    rot = Rotation.random(B * P, random_state=seed).as_matrix().reshape(B, P, 3, 3).astype(np.float32)
+    trans = (rng.normal(size=(B, P, 3)) * 0.2).astype(np.float32)
+    return {"points": pts, "mask": np.ones((B, P), bool), "rot": rot, "trans": trans}
 
 
 def main(argv=None):
@@ -38,8 +48,8 @@ def main(argv=None):
     base = get(args.preset)
     config = dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=args.parts, num_points=512))
     B, P = args.objects, args.parts
-    batch = jax.device_put(_synthetic_batch(B, P, 512))
-    one = jax.device_put(_synthetic_batch(1, P, 512))
+    batch = jax.device_put(synthetic_batch(B, P, 512))
+    one = jax.device_put(synthetic_batch(1, P, 512))
     calls = {}
     for name, opts in VARIANTS.items():
         if "train" in args.what:
@@ -52,7 +62,6 @@ def main(argv=None):
                 return m
             calls[f"train/{name}"] = call
         if "assemble" in args.what:
-            from jax_assembly.model.core import forward, model_config
             params = create_state(jax.random.PRNGKey(0), config).params
             cfg = model_config(config)
             fwd = jax.jit(lambda p, x, m: forward(p, x, m, cfg)["rot"], compiler_options=opts).lower(

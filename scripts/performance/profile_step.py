@@ -6,7 +6,7 @@ biggest fusions' roots so they can be traced back to the model's code.
     python scripts/performance/profile_step.py [--preset mating_paper] [--what train|assemble]
         [--objects 4] [--parts 8] [--reps 3] [--top 40] [--set KEY=VALUE ...] [--out profile.json]
 
-It uses bin/bench's synthetic batch and compiled step (same shapes as ``bin/bench``). The sums
+It uses random parts and the compiled step at ``bin/bench``'s shapes. The sums
 are wall time inside each operation on the calling thread pool; on a shared machine they carry
 its load, so read them as shares of the step, not as absolute times.
 """
@@ -25,12 +25,21 @@ import jax
 import numpy as np
 
 import jax_assembly as ja
-from jax_assembly._jit import jit
-from jax_assembly.bench import _synthetic_batch
 from jax_assembly.config import override
+from jax_assembly.model import forward, model_config
 from jax_assembly.presets import get
 from jax_assembly.train import create_state
 from jax_assembly.train.step import train_step
+
+
+def synthetic_batch(B, P, N, seed=0):
+    """Random parts in the batch contract (as bin/bench's; speed does not depend on the values)."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(seed)
+    pts = (rng.normal(size=(B, P, N, 3)) * [0.15, 0.1, 0.05]).astype(np.float32)
+    rot = Rotation.random(B * P, random_state=seed).as_matrix().reshape(B, P, 3, 3).astype(np.float32)
+    trans = (rng.normal(size=(B, P, 3)) * 0.2).astype(np.float32)
+    return {"points": pts, "mask": np.ones((B, P), bool), "rot": rot, "trans": trans}
 
 
 def _events(trace_dir):
@@ -63,23 +72,25 @@ def main(argv=None):
     base = override(get(args.preset), args.assignments)
     config = dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=args.parts, num_points=512))
     B, P = args.objects, args.parts
-    batch = _synthetic_batch(B, P, config.data.num_points)
+    batch = synthetic_batch(B, P, config.data.num_points)
     if args.what == "train":
         batch = jax.device_put(batch)
         state = create_state(jax.random.PRNGKey(0), config)
-        compiled = jit(lambda s, b: train_step(s, b, config), donate_argnums=0).lower(state, batch).compile()
+        compiled = jax.jit(lambda s, b: train_step(s, b, config), donate_argnums=0,
+                           compiler_options=ja.compiler_options()).lower(state, batch).compile()
         holder = {"s": state}
 
         def call():
             holder["s"], m = compiled(holder["s"], batch)
             return m
     else:
-        from jax_assembly.model.core import _assemble_batched, model_config
         params = ja.init_params(jax.random.PRNGKey(0), config)
-        compiled = _assemble_batched.lower(params, batch["points"], batch["mask"], model_config(config)).compile()
+        cfg = model_config(config)
+        compiled = jax.jit(lambda p, x, m: (lambda o: (o["rot"], o["trans"]))(forward(p, x, m, cfg)),
+                           compiler_options=ja.compiler_options()).lower(params, batch["points"], batch["mask"]).compile()
 
-        def call():
-            return ja.assemble(params, batch["points"], batch["mask"], config)
+        def call():  # ja.assemble's computation (its jitted forward pass)
+            return compiled(params, batch["points"], batch["mask"])
     jax.block_until_ready(call())
     jax.block_until_ready(call())
     ts = []
