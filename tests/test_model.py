@@ -478,10 +478,10 @@ def _reference_fa_branches(enc, pts, cfg):
 def test_frame_averaged_branches_equal_the_one_branch_at_a_time_reference():
     # the encoder runs the four branches side by side in each point's row (one gather per layer)
     cfg = dataclasses.replace(FA, k=5)
-    enc = ja.init_params(jax.random.PRNGKey(5), cfg)["gen"]["encoder"]
+    enc = E.fa_encoder_init(jax.random.PRNGKey(5), cfg)
     pts = jax.random.normal(jax.random.PRNGKey(6), (48, 3)) * jnp.array([0.3, 0.2, 0.1])
     pts = pts - pts.mean(0)
-    got = jax.jit(lambda x: E.fa_encoder_branches(enc, x, cfg)[:3])(pts)
+    got = E.fa_encoder_branches(enc, pts, cfg)[:3]
     want = _reference_fa_branches(enc, pts, cfg)
     for a, b, what in zip(got, want, ("F_d", "inv_d", "score_d")):
         _close(a, b, width=cfg.fa_width * 2 + 1, what=what)
