@@ -4,7 +4,7 @@
 Usage (in the torch environment of ``make_fixture.py``)::
 
     python scripts/release/bench_release.py RELEASE_DIR [--parts 8 32] [--reps 3] \\
-        [--bench bench.json] [--out bench_release.json]
+        [--bench bench.json [bench_recipe.json ...]] [--out bench_release.json]
 
 The release's own ``VN_DGCNN(512)`` and ``Ori_Regressor(512)`` (imported from ``RELEASE_DIR``
 as ``make_fixture.py`` imports them, files unedited), torch with 2 threads, random parts of
@@ -13,7 +13,7 @@ translation error, each averaged per object) and Adam (lr 1e-3). The median of `
 steps after one warm-up step, per batch size. Encoder and regressor only, as the release
 trains by default (no reconstruction, embedding or discriminator).
 
-``--bench`` reads a ``bin/bench --out`` JSON of this machine, measured in the same sitting,
+``--bench`` reads ``bin/bench --out`` JSONs of this machine, measured in the same sitting,
 and adds the ratios of the release's time per part to each of its train-step timings.
 The release takes about 0.9 s per part: keep ``--reps`` small.
 """
@@ -109,7 +109,8 @@ def main(argv=None):
     ap.add_argument("--feat-dim", type=int, default=512)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--bench", default=None, help="a bin/bench --out JSON from the same sitting")
+    ap.add_argument("--bench", nargs="+", default=None,
+                    help="bin/bench --out JSONs from the same sitting (e.g. the paper default and --preset mating)")
     ap.add_argument("--out", default="bench_release.json")
     args = ap.parse_args(argv)
     if torch is None:
@@ -130,8 +131,8 @@ def main(argv=None):
            "threads": args.threads, "k": args.k, "feat_dim": args.feat_dim, "reps": args.reps,
            "machine": platform.machine(), "cpus": os.cpu_count(), "runs": runs}
     if args.bench:
-        res["bin_bench"] = _bench_ratios(args.bench, runs[-1]["step_per_part_s"])
-        res["bin_bench"]["release_parts"] = runs[-1]["parts"]
+        res["bin_bench"] = [dict(_bench_ratios(path, runs[-1]["step_per_part_s"]), release_parts=runs[-1]["parts"])
+                            for path in args.bench]
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     print(f"wrote {args.out}")
