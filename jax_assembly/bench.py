@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-__all__ = ["main", "run_benchmarks", "run_matching", "cut_cloud", "MATCHING_PARTS"]
+__all__ = ["main", "run_benchmarks", "run_matching", "cut_cloud", "synthetic_batch", "MATCHING_PARTS"]
 
 
 def _median_time(fn, reps):
@@ -42,7 +42,7 @@ def _flops(compiled):
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
-def _synthetic_batch(B, P, N, seed=0):
+def synthetic_batch(B, P, N, seed=0):
     """Random parts in the batch contract (speed does not depend on the shapes)."""
     rng = np.random.default_rng(seed)
     from scipy.spatial.transform import Rotation
@@ -68,7 +68,7 @@ def _bench_train(config, B, P, reps):
     from .train import create_state
     from .train.step import train_step
 
-    batch = jax.device_put(_synthetic_batch(B, P, config.data.num_points))
+    batch = jax.device_put(synthetic_batch(B, P, config.data.num_points))
     state = create_state(jax.random.PRNGKey(0), config)
     step = jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
     t0 = time.perf_counter()
@@ -106,12 +106,12 @@ def _bench_assemble(config, B_thru, P, reps):
     import jax_assembly as ja
 
     params = ja.init_params(jax.random.PRNGKey(0), config)
-    one = _synthetic_batch(1, P, config.data.num_points)
+    one = synthetic_batch(1, P, config.data.num_points)
     t0 = time.perf_counter()
     jax.block_until_ready(ja.assemble(params, one["points"], one["mask"], config))
     compile_s = time.perf_counter() - t0
     lat = _median_time(lambda: ja.assemble(params, one["points"], one["mask"], config), reps)
-    many = _synthetic_batch(B_thru, P, config.data.num_points)
+    many = synthetic_batch(B_thru, P, config.data.num_points)
     jax.block_until_ready(ja.assemble(params, many["points"], many["mask"], config))
     t = _median_time(lambda: ja.assemble(params, many["points"], many["mask"], config), reps)
     return {"assemble_latency_s": lat, "assemble_compile_s": compile_s,
@@ -236,12 +236,12 @@ _RSS_SCRIPT = r"""
 import json, resource, sys
 sys.path.insert(0, {root!r})
 import jax
-from jax_assembly.bench import _synthetic_batch
+from jax_assembly.bench import synthetic_batch
 from jax_assembly.config import from_dict
 from jax_assembly.train import create_state
 from jax_assembly.train.step import train_step
 config = from_dict(json.loads({cfg!r}))
-batch = jax.device_put(_synthetic_batch({B}, {P}, config.data.num_points))
+batch = jax.device_put(synthetic_batch({B}, {P}, config.data.num_points))
 state = create_state(jax.random.PRNGKey(0), config)
 from jax_assembly._jit import jit
 step = jit(lambda s, b: train_step(s, b, config), donate_argnums=0)

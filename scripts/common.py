@@ -4,11 +4,12 @@ The scripts live one folder a study below ``scripts/`` (scripts/README.md); one 
 module puts ``scripts/`` on its path first::
 
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from common import RESULTS, train_record, write_json
+    from common import RESULTS, interleaved_medians, train_record, write_json
 """
 import json
 import os
 import sys
+import time
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(REPO, "docs", "results")
@@ -32,3 +33,22 @@ def write_json(path, doc):
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path, "w") as f:
         json.dump(doc, f, indent=1)
+
+
+def interleaved_medians(calls, reps):
+    """Time every callable of ``calls`` (name -> function returning jax arrays) ``reps`` times,
+    alternating between them after one warm-up call each, so that a shared machine's load falls
+    on all of them alike -> ``{name: {"wall_ms", "cpu_ms"}}`` (medians; cpu: this process's)."""
+    import jax
+    import numpy as np
+    for c in calls.values():
+        jax.block_until_ready(c())
+    wall = {n: [] for n in calls}
+    cpu = {n: [] for n in calls}
+    for _ in range(reps):
+        for n, c in calls.items():
+            t, p = time.perf_counter(), time.process_time()
+            jax.block_until_ready(c())
+            wall[n].append(time.perf_counter() - t)
+            cpu[n].append(time.process_time() - p)
+    return {n: {"wall_ms": 1000 * float(np.median(wall[n])), "cpu_ms": 1000 * float(np.median(cpu[n]))} for n in calls}

@@ -12,28 +12,22 @@ YNNPACK fusions: XLA's own kernels for everything).
 import argparse
 import dataclasses
 import json
-import time
+import os
+import sys
 
 import jax
-import numpy as np
 
-from jax_assembly.model import forward, model_config
-from jax_assembly.presets import get
-from jax_assembly.train import create_state
-from jax_assembly.train.step import train_step
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from common import interleaved_medians  # noqa: E402  (scripts/common.py)
+
+from jax_assembly.bench import synthetic_batch  # noqa: E402
+from jax_assembly.model import forward, model_config  # noqa: E402
+from jax_assembly.presets import get  # noqa: E402
+from jax_assembly.train import create_state  # noqa: E402
+from jax_assembly.train.step import train_step  # noqa: E402
 
 VARIANTS = {"dot": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
             "none": {"xla_cpu_experimental_ynn_fusion_type": ""}}
-
-
-def synthetic_batch(B, P, N, seed=0):
-    """Random parts in the batch contract (as bin/bench's; speed does not depend on the values)."""
-    from scipy.spatial.transform import Rotation
-    rng = np.random.default_rng(seed)
-    pts = (rng.normal(size=(B, P, N, 3)) * [0.15, 0.1, 0.05]).astype(np.float32)
-    rot = Rotation.random(B * P, random_state=seed).as_matrix().reshape(B, P, 3, 3).astype(np.float32)
-    trans = (rng.normal(size=(B, P, 3)) * 0.2).astype(np.float32)
-    return {"points": pts, "mask": np.ones((B, P), bool), "rot": rot, "trans": trans}
 
 
 def main(argv=None):
@@ -67,17 +61,7 @@ def main(argv=None):
             fwd = jax.jit(lambda p, x, m: forward(p, x, m, cfg)["rot"], compiler_options=opts).lower(
                 params, one["points"], one["mask"]).compile()
             calls[f"assemble/{name}"] = lambda fwd=fwd, params=params: fwd(params, one["points"], one["mask"])
-    for c in calls.values():
-        jax.block_until_ready(c())
-    wall = {n: [] for n in calls}
-    cpu = {n: [] for n in calls}
-    for _ in range(args.reps):
-        for n, c in calls.items():
-            t, p = time.perf_counter(), time.process_time()
-            jax.block_until_ready(c())
-            wall[n].append(time.perf_counter() - t)
-            cpu[n].append(time.process_time() - p)
-    res = {n: {"wall_ms": 1000 * float(np.median(wall[n])), "cpu_ms": 1000 * float(np.median(cpu[n]))} for n in calls}
+    res = interleaved_medians(calls, args.reps)
     for n, r in res.items():
         print(f"{n:20s} wall {r['wall_ms']:9.1f} ms   cpu {r['cpu_ms']:9.1f} ms")
     if args.out:

@@ -20,10 +20,11 @@ import subprocess
 import sys
 import tarfile
 import tempfile
-import time
 
 import jax
-import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from common import interleaved_medians  # noqa: E402  (scripts/common.py)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -38,6 +39,11 @@ def _import_revision(rev):
     return name
 
 
+def _batch_fn(bench):
+    """The revision's random-batch helper (``synthetic_batch``; ``_synthetic_batch`` before it was public)."""
+    return getattr(bench, "synthetic_batch", None) or bench._synthetic_batch
+
+
 def _calls(pkg, preset, B, P, what):
     presets = importlib.import_module(pkg + ".presets")
     bench = importlib.import_module(pkg + ".bench")
@@ -49,7 +55,7 @@ def _calls(pkg, preset, B, P, what):
     config = dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=P, num_points=512))
     out = {}
     if "train" in what:
-        batch = jax.device_put(bench._synthetic_batch(B, P, 512))
+        batch = jax.device_put(_batch_fn(bench)(B, P, 512))
         state = train.create_state(jax.random.PRNGKey(0), config)
         step = jit(lambda s, b: step_mod.train_step(s, b, config), donate_argnums=0).lower(state, batch).compile()
         holder = {"s": state}
@@ -59,7 +65,7 @@ def _calls(pkg, preset, B, P, what):
             return m
         out["train"] = train_call
     if "assemble" in what:
-        one = jax.device_put(bench._synthetic_batch(1, P, 512))
+        one = jax.device_put(_batch_fn(bench)(1, P, 512))
         params = train.create_state(jax.random.PRNGKey(0), config).params
         cfg = core.model_config(config)
         fwd = jit(lambda p, x, m: (lambda o: (o["rot"], o["trans"]))(core.forward(p, x, m, cfg))).lower(
@@ -84,17 +90,7 @@ def main(argv=None):
     for side, pkg in sides.items():
         for what, c in _calls(pkg, args.preset, args.objects, args.parts, args.what).items():
             calls[f"{what}/{side}"] = c
-    for c in calls.values():
-        jax.block_until_ready(c())
-    wall = {n: [] for n in calls}
-    cpu = {n: [] for n in calls}
-    for _ in range(args.reps):
-        for n, c in calls.items():
-            t, p = time.perf_counter(), time.process_time()
-            jax.block_until_ready(c())
-            wall[n].append(time.perf_counter() - t)
-            cpu[n].append(time.process_time() - p)
-    res = {n: {"wall_ms": 1000 * float(np.median(wall[n])), "cpu_ms": 1000 * float(np.median(cpu[n]))} for n in calls}
+    res = interleaved_medians(calls, args.reps)
     for n, r in res.items():
         print(f"{n:16s} wall {r['wall_ms']:9.1f} ms   cpu {r['cpu_ms']:9.1f} ms")
     for what in args.what:

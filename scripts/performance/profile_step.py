@@ -25,21 +25,12 @@ import jax
 import numpy as np
 
 import jax_assembly as ja
+from jax_assembly.bench import synthetic_batch
 from jax_assembly.config import override
 from jax_assembly.model import forward, model_config
 from jax_assembly.presets import get
 from jax_assembly.train import create_state
 from jax_assembly.train.step import train_step
-
-
-def synthetic_batch(B, P, N, seed=0):
-    """Random parts in the batch contract (as bin/bench's; speed does not depend on the values)."""
-    from scipy.spatial.transform import Rotation
-    rng = np.random.default_rng(seed)
-    pts = (rng.normal(size=(B, P, N, 3)) * [0.15, 0.1, 0.05]).astype(np.float32)
-    rot = Rotation.random(B * P, random_state=seed).as_matrix().reshape(B, P, 3, 3).astype(np.float32)
-    trans = (rng.normal(size=(B, P, 3)) * 0.2).astype(np.float32)
-    return {"points": pts, "mask": np.ones((B, P), bool), "rot": rot, "trans": trans}
 
 
 def _events(trace_dir):
