@@ -4,7 +4,7 @@ The scripts live one folder a study below ``scripts/`` (scripts/README.md); one 
 module puts ``scripts/`` on its path first::
 
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from common import RESULTS, interleaved_medians, train_record, write_json
+    from common import RESULTS, add_ab_arguments, interleaved_medians, train_record, write_json
 """
 import json
 import os
@@ -52,3 +52,14 @@ def interleaved_medians(calls, reps):
             wall[n].append(time.perf_counter() - t)
             cpu[n].append(time.process_time() - p)
     return {n: {"wall_ms": 1000 * float(np.median(wall[n])), "cpu_ms": 1000 * float(np.median(cpu[n]))} for n in calls}
+
+
+def add_ab_arguments(ap):
+    """The options of the interleaved A/B timings (scripts/performance/ab_*.py): the preset, the
+    batch (objects x parts, 512 points), repetitions, what to time (train step, assemble), JSON out."""
+    ap.add_argument("--preset", default="mating_paper")
+    ap.add_argument("--objects", type=int, default=4)
+    ap.add_argument("--parts", type=int, default=8)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--what", nargs="+", default=["train", "assemble"])
+    ap.add_argument("--out", default=None)

@@ -18,7 +18,7 @@ import sys
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from common import interleaved_medians  # noqa: E402  (scripts/common.py)
+from common import add_ab_arguments, interleaved_medians  # noqa: E402  (scripts/common.py)
 
 from jax_assembly.bench import synthetic_batch  # noqa: E402
 from jax_assembly.model import forward, model_config  # noqa: E402
@@ -32,12 +32,7 @@ VARIANTS = {"dot": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="mating_paper")
-    ap.add_argument("--objects", type=int, default=4)
-    ap.add_argument("--parts", type=int, default=8)
-    ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--what", nargs="+", default=["train", "assemble"])
-    ap.add_argument("--out", default=None)
+    add_ab_arguments(ap)
     args = ap.parse_args(argv)
     base = get(args.preset)
     config = dataclasses.replace(base, data=dataclasses.replace(base.data, max_parts=args.parts, num_points=512))

@@ -24,7 +24,7 @@ import tempfile
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from common import interleaved_medians  # noqa: E402  (scripts/common.py)
+from common import add_ab_arguments, interleaved_medians  # noqa: E402  (scripts/common.py)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -77,12 +77,7 @@ def _calls(pkg, preset, B, P, what):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("rev", help="the earlier commit (the 'base' side)")
-    ap.add_argument("--preset", default="mating_paper")
-    ap.add_argument("--objects", type=int, default=4)
-    ap.add_argument("--parts", type=int, default=8)
-    ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--what", nargs="+", default=["train", "assemble"])
-    ap.add_argument("--out", default=None)
+    add_ab_arguments(ap)
     args = ap.parse_args(argv)
     sys.path.insert(0, ROOT)
     sides = {"base": _import_revision(args.rev), "head": "jax_assembly"}
