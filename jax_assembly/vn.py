@@ -260,7 +260,6 @@ def block_mean_apply(params, x_NxCx3, norm_mode="instance", negative_slope=0.2, 
     The same function as :func:`block_apply` then the mean, with ``3x`` fewer values to compute
     and store; any other configuration falls back to exactly that composition.
     """
-    chan = _chan_axis(vec_axis)
     w, u = params["lin"]["w"], params["dir"]["w"]
     has_norm = "norm" in params and norm_mode != "none"
     fast = x_NxCx3.ndim == 3 and u.shape[0] == 1 and (not has_norm or norm_mode == "instance_rms")
