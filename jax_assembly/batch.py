@@ -14,15 +14,16 @@ A batch is a dict of arrays with a leading batch axis ``B`` and ``P = max_parts`
 
 :data:`BATCH_KEYS` are the arrays every step and metric reads; :data:`OPTIONAL_BATCH_KEYS`
 are arrays a step reads when present (``azimuth_free`` ``bool [B]``: the object is a surface
-of revolution, see :func:`jax_assembly.losses.best_azimuth`). The string fields stay on the
-host.
+of revolution, see :func:`jax_assembly.losses.best_azimuth`; ``pose_free`` ``bool [B]``: the
+object's frame carries no orientation, so only its relative placement is supervised, see
+:func:`jax_assembly.train.objective.generator_loss`). The string fields stay on the host.
 """
 from __future__ import annotations
 
 __all__ = ["BATCH_KEYS", "OPTIONAL_BATCH_KEYS", "arrays"]
 
 BATCH_KEYS = ("points", "mask", "rot", "trans")
-OPTIONAL_BATCH_KEYS = ("azimuth_free",)
+OPTIONAL_BATCH_KEYS = ("azimuth_free", "pose_free")
 
 
 def arrays(batch, optional: bool = True) -> dict:

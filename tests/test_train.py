@@ -19,6 +19,7 @@ from jax_assembly.train import objective
 from jax_assembly.train import (ArrayBatchSource, NonFiniteLossError, create_state, disc_step, gen_step,
                                 load_checkpoint, train)
 from jax_assembly.batch import BATCH_KEYS
+from jax_assembly.config import ModelConfig
 from jax_assembly.testing import float32_atol
 from conftest import bar_samples, tiny_config
 
@@ -557,3 +558,63 @@ def test_resume_drops_entries_the_model_no_longer_builds(tmp_path):
     assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(now)
     assert _trees_equal(got.opt_gen, bump(tx_gen.init(now.params["gen"]))) and _trees_equal(got.params, now.params)
     assert _trees_equal(got.opt_disc, now.opt_disc) and _trees_equal(got.rng, now.rng)
+
+
+def test_pose_free_objects_keep_only_the_terms_that_do_not_read_their_frame():
+    """``batch["pose_free"]`` masks the flagged objects out of the pose terms (here checked
+    against a numpy geodesic mean over the other objects' parts) and leaves the contact term
+    as it is; all False is the plain objective, all True leaves only the contact term."""
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, model=ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16,
+                                                     corr=False, rot_head="vn_svd", head_trans="vector",
+                                                     vn_head_channels=(8, 4), head_hidden=16, recon=False,
+                                                     adv=False, te=False, contact_head=True),
+                              loss=dataclasses.replace(cfg.loss, contact=1.0))
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    b = dict(_batch(bar_samples(4, seed=7)))
+    key = jax.random.PRNGKey(2)
+    _, (plain, aux) = _jit_loss(params, b, key, cfg)
+    _, (none, _) = _jit_loss(params, {**b, "pose_free": jnp.zeros(4, bool)}, key, cfg)
+    assert set(none) == set(plain) and {"rot", "trans", "point", "contact"} <= set(plain)
+    for k in plain:
+        np.testing.assert_allclose(float(none[k]), float(plain[k]), rtol=1e-6, err_msg=k)
+    free = np.array([True, False, True, False])
+    _, (some, _) = _jit_loss(params, {**b, "pose_free": jnp.asarray(free)}, key, cfg)
+    m = np.asarray(b["mask"], bool) & ~free[:, None]
+    R, Rg = np.asarray(aux["rot"], np.float64), np.asarray(b["rot"], np.float64)
+    cos = (np.trace(np.swapaxes(R, -1, -2) @ Rg, axis1=-2, axis2=-1) - 1) / 2
+    want = np.arccos(np.clip(cos, -1, 1))[m].mean()
+    np.testing.assert_allclose(float(some["rot"]), want, atol=1e-4)
+    t, tg = np.asarray(aux["trans"], np.float64), np.asarray(b["trans"], np.float64)
+    np.testing.assert_allclose(float(some["trans"]), np.sum((t - tg) ** 2, -1)[m].mean(), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(float(some["contact"]), float(plain["contact"]), rtol=1e-6)
+    _, (all_free, _) = _jit_loss(params, {**b, "pose_free": jnp.ones(4, bool)}, key, cfg)
+    for k in ("rot", "trans", "point"):
+        assert float(all_free[k]) == 0.0, k
+    assert float(all_free["contact"]) > 0.0
+    np.testing.assert_allclose(float(all_free["contact"]), float(plain["contact"]), rtol=1e-6)
+
+
+def test_batch_source_marks_the_shapes_with_no_canonical_pose():
+    """The families (canonical pose "none") are pose-free, the categories are not; a source
+    over categories alone adds no ``pose_free`` key, so such runs compile what they did."""
+    from jax_assembly.train.data import DatasetBatchSource, pose_free_categories
+    assert pose_free_categories(("Blob", "Box", "Joined", "Mug")) == ("Blob", "Joined")
+
+    class Stub:
+        name = "stub"
+
+        def __init__(self, cats):
+            self.cats = np.asarray(cats)
+            self.categories = sorted(set(cats))
+
+        def __len__(self):
+            return len(self.cats)
+
+        def batches(self, batch_size, epoch, drop_last=True, start=0, prefetch=0):
+            for i in range(start, len(self) // batch_size):
+                yield {"category": self.cats[i * batch_size:(i + 1) * batch_size]}
+
+    batch = next(DatasetBatchSource(Stub(["Blob", "Box", "Shell", "Mug"]), 4).iterate(0))
+    np.testing.assert_array_equal(batch["pose_free"], [True, False, True, False])
+    assert "pose_free" not in next(DatasetBatchSource(Stub(["Bowl", "Box"]), 2).iterate(0))

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..config import DataConfig
 
-__all__ = ["ensure_benchmark", "family_options", "open_split", "DatasetBatchSource", "pad_batch", "eval_batches"]
+__all__ = ["ensure_benchmark", "family_options", "open_split", "pose_free_categories", "DatasetBatchSource", "pad_batch", "eval_batches"]
 
 
 def _split_file(dcfg: DataConfig, split: str) -> str:
@@ -74,20 +74,33 @@ def open_split(dcfg: DataConfig, split: str, *, seed: int = 0, rotation: str | N
         rotation=rotation or dcfg.rotation, seed=seed, limit=limit or None, whole_object=dcfg.whole_object)
 
 
+def pose_free_categories(categories) -> tuple[str, ...]:
+    """The names among ``categories`` whose shapes have no canonical pose (rule "none")."""
+    from ..data.families import FAMILY_POSE_RULES
+
+    return tuple(c for c in categories if FAMILY_POSE_RULES.get(c) == "none")
+
+
 class DatasetBatchSource:
     """Training batches by global step: step ``s`` is batch ``s % n`` of epoch ``s // n``
     (``n`` full batches per epoch), each a pure function of ``(seed, epoch, index)``.
 
     With ``azimuth_free`` category names, every batch also carries ``azimuth_free`` (bool
     ``[B]``): the objects whose pose losses ignore a rotation of the whole object about z
-    (``loss.azimuth_free``, see :func:`jax_assembly.losses.best_azimuth`)."""
+    (``loss.azimuth_free``, see :func:`jax_assembly.losses.best_azimuth`). With ``pose_free``
+    category names (by default those of ``dataset`` whose canonical pose is "none": the shape
+    families, :data:`jax_assembly.data.families.FAMILY_POSE_RULES`), every batch carries
+    ``pose_free`` (bool ``[B]``): the objects whose pose terms are left out of the objective,
+    since their frame is a random rotation (see
+    :func:`jax_assembly.train.objective.generator_loss`)."""
 
-    def __init__(self, dataset, batch_size: int, prefetch: int = 2, azimuth_free=()):
+    def __init__(self, dataset, batch_size: int, prefetch: int = 2, azimuth_free=(), pose_free=None):
         if len(dataset) < batch_size:
             raise ValueError(f"{dataset.name}: {len(dataset)} samples, fewer than batch_size={batch_size}")
         self.dataset, self.batch_size, self.prefetch = dataset, batch_size, prefetch
         self.steps_per_epoch = len(dataset) // batch_size
         self.azimuth_free = tuple(azimuth_free)
+        self.pose_free = tuple(pose_free_categories(getattr(dataset, "categories", ())) if pose_free is None else pose_free)
 
     def iterate(self, start_step: int):
         epoch, first = divmod(start_step, self.steps_per_epoch)
@@ -96,6 +109,8 @@ class DatasetBatchSource:
                                               prefetch=self.prefetch):
                 if self.azimuth_free:
                     batch["azimuth_free"] = np.isin(batch["category"], self.azimuth_free)
+                if self.pose_free:
+                    batch["pose_free"] = np.isin(batch["category"], self.pose_free)
                 yield batch
             epoch, first = epoch + 1, 0
 

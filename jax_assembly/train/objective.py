@@ -26,7 +26,7 @@ GENERATOR_TERMS = {
     "recon": ("recon", lambda c: losses.reconstruction_loss(c["recon"](), c["gt_pts"], c["mask"])),
     "embed": ("embed", lambda c: losses.embedding_loss(c["H"], c["F_whole"], c["mask"], c["R_embed"])),
     "adv": ("adv", lambda c: losses.generator_adversarial_loss(c["score_fake"]())),
-    "contact": ("contact", lambda c: losses.contact_loss(c["contact_logits"], c["contact_labels"](), c["mask"])),
+    "contact": ("contact", lambda c: losses.contact_loss(c["contact_logits"], c["contact_labels"](), c["part_mask"])),
 }
 
 
@@ -56,6 +56,10 @@ def generator_loss(params, batch, key, config: Config, train: bool = True):
     subsampled assembled shapes the discriminator step reuses. With ``model.norm="batch"``,
     ``train`` picks the batch statistics (``aux["stats"]``: the updated running averages) or the
     running ones (``params["stats"]``).
+
+    With ``batch["pose_free"]`` (bool ``[B]``) the objects it marks keep only the terms that do
+    not read their frame (``contact``): their pose, point, reconstruction and embedding terms
+    are masked out, since a shape with no canonical pose is stored under a random rotation.
     """
     mcfg, w = config.model, config.loss
     pts, mask = batch["points"], batch["mask"].astype(bool)
@@ -87,8 +91,10 @@ def generator_loss(params, batch, key, config: Config, train: bool = True):
         idx, valid = subsample_valid(k_adv, mask, n, min(mcfg.disc_points, pts.shape[1] * n))
         fake, real = take_points(pred_pts, idx), take_points(gt_pts, idx)
         aux.update(fake=fake, real=real, valid=valid)
+    # the parts whose ground-truth frame is meaningful (all, unless some objects are pose-free)
+    pose_mask = mask & ~batch["pose_free"].astype(bool)[:, None] if "pose_free" in batch else mask
     ctx = {
-        "R": R, "t": t, "R_gt": batch["rot"], "t_gt": batch["trans"], "mask": mask,
+        "R": R, "t": t, "R_gt": batch["rot"], "t_gt": batch["trans"], "mask": pose_mask, "part_mask": mask,
         "pred_pts": pred_pts, "gt_pts": gt_pts, "H": out["H"], "F_whole": out.get("F_whole"),
         "R_embed": R if mcfg.te_frame == "assembled" else None,
         "contact_logits": out.get("contact_logits"),
