@@ -133,6 +133,13 @@ def test_attach_object_pose_joins_two_checkpoints(tmp_path):
     b = bar_samples(2, P=2, N=40, seed=7, min_parts=2)
     R, t = ja.assemble(params, b["points"], b["mask"], config)
     assert np.all(np.isfinite(np.asarray(R))) and np.all(np.isfinite(np.asarray(t)))
+    # a joined checkpoint gives its object stage to another first stage
+    p3 = ja.init_params(jax.random.PRNGKey(8), first)
+    save_params(str(tmp_path / "first2"), p3, first)
+    again, config2 = load_checkpoint(attach_object_pose(str(tmp_path / "first2"), dest, str(tmp_path / "joined2")))
+    assert config2.model.object_pose and config2.name == "obj"
+    chex.assert_trees_all_close(again["gen"]["object"], params["gen"]["object"], atol=0, rtol=0)
+    chex.assert_trees_all_close(again["gen"]["encoder"], p3["gen"]["encoder"], atol=0, rtol=0)
     # the object model must come from whole objects and share the architecture
     save_params(str(tmp_path / "parts_only"), p2, dataclasses.replace(obj, data=DataConfig()))
     with pytest.raises(ValueError, match="whole_object"):

@@ -77,7 +77,8 @@ def export_checkpoint(workdir: str, name: str, command: str, results_json: str |
 
 def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=(), name: str | None = None) -> str:
     """Join a first-stage checkpoint (``parts_path``: a run, step or shipped name) and an
-    object-pose model (``object_path``: trained with ``data.whole_object``) into one
+    object-pose model (``object_path``: trained with ``data.whole_object``, or a joined checkpoint
+    such as the shipped ``mating_object``, whose object stage is taken) into one
     inference checkpoint at ``dest`` with ``model.object_pose=True`` (and ``overrides``,
     ``key=value`` strings), readable by :func:`~jax_assembly.train.load_checkpoint`,
     ``bin/eval --workdir`` and :func:`export_checkpoint`. The two models must share their
@@ -89,9 +90,15 @@ def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=(
 
     params, config = load_checkpoint(parts_path)
     obj_params, obj_config = load_checkpoint(object_path)
-    if not obj_config.data.whole_object:
+    joined = obj_config.model.object_pose and "object" in obj_params["gen"]
+    if joined:  # the object stage of a joined checkpoint: its parameters, compared as an object model
+        obj_gen = obj_params["gen"]["object"]
+        obj_config = dataclasses.replace(obj_config, model=dataclasses.replace(obj_config.model, object_pose=False))
+    elif not obj_config.data.whole_object:
         raise ValueError(f"{object_path} was not trained on whole objects (data.whole_object=False): "
                          "train the object stage with e.g. bin/train --config mating_object")
+    else:
+        obj_gen = obj_params["gen"]
     want, got = object_stage_config(config), object_stage_config(obj_config)
     if want != got:
         diff = [f.name for f in dataclasses.fields(want) if getattr(want, f.name) != getattr(got, f.name)]
@@ -101,7 +108,7 @@ def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=(
                                  model=dataclasses.replace(config.model, object_pose=True))
     if overrides:
         config = override(config, list(overrides))
-    keep = dict(_inference_params(params["gen"]), object=_inference_params(obj_params["gen"]))
+    keep = dict(_inference_params(params["gen"]), object=_inference_params(obj_gen))
     save_params(os.path.abspath(dest), {"gen": keep}, config)
     return dest
 

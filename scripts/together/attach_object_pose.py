@@ -3,7 +3,8 @@
     python scripts/together/attach_object_pose.py PARTS OBJECT DEST [KEY=VALUE ...]
 
 PARTS: the first stage (a run, a step folder or a shipped name, e.g. ``mating_contact``);
-OBJECT: a run trained on whole objects (``bin/train --config mating_object``); DEST: the folder
+OBJECT: a run trained on whole objects (``bin/train --config mating_object``) or a joined checkpoint
+(e.g. the shipped ``mating_object``: its object stage is taken); DEST: the folder
 written, readable by ``bin/eval --workdir DEST``. ``KEY=VALUE`` entries change its config.
 """
 import sys

@@ -8,6 +8,10 @@ random choice would have (the contact share) and the share of the true contact p
 set holds (recall).
 
     python scripts/together/contact_transfer.py mating_object data/external external --repeats 8 --out docs/results/together/external/contact_transfer.json
+
+``--split`` takes several splits of the folder (one row each); a checkpoint that is not shipped
+(a run directory or checkpoint path) has no stored samples, so its rows are the folder's only.
+Samples go through the network ``--chunk`` objects at a time.
 """
 import argparse
 import os
@@ -27,6 +31,12 @@ from jax_assembly.model import forward
 from jax_assembly.pretrained import pretrained_path
 
 
+def _chunked_scores(params, config, ds, fraction, radius, chunk):
+    parts = [_scores(params, config, ds.batch(np.arange(i, min(i + chunk, len(ds))), epoch=0), fraction, radius)
+             for i in range(0, len(ds), chunk)]
+    return tuple(np.concatenate(a) for a in zip(*parts))
+
+
 def _scores(params, config, batch, fraction, radius):
     pts, mask = jnp.asarray(batch["points"]), jnp.asarray(batch["mask"])
     gt = g.apply_pose(jnp.asarray(batch["rot"]), jnp.asarray(batch["trans"]), pts)
@@ -44,21 +54,25 @@ def main():
     p.add_argument("checkpoint")
     p.add_argument("root")
     p.add_argument("subset")
-    p.add_argument("--split", default="test")
+    p.add_argument("--split", nargs="+", default=["test"])
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--fraction", type=float, default=0.3)
     p.add_argument("--radius", type=float, default=0.04)
+    p.add_argument("--chunk", type=int, default=32)
     p.add_argument("--out")
     args = p.parse_args()
     params, config = ja.load_checkpoint(args.checkpoint)
-    stored = dict(np.load(os.path.join(os.path.dirname(pretrained_path(args.checkpoint)), "samples.npz")))
-    rows = {"benchmark (stored test samples)": _scores(params, config, stored, args.fraction, args.radius)}
-    draws = []
-    for r in range(args.repeats):
-        ds = open_dataset(args.root, subset=args.subset, split=args.split, num_points=config.data.num_points,
-                          seed=r, rotation="so3")
-        draws.append(_scores(params, config, ds.batch(np.arange(len(ds)), epoch=0), args.fraction, args.radius))
-    rows[f"{args.subset} ({args.split}, {args.repeats} draws)"] = tuple(np.concatenate(a) for a in zip(*draws))
+    rows = {}
+    if not os.path.exists(args.checkpoint):  # a shipped name: its stored test samples too
+        stored = dict(np.load(os.path.join(os.path.dirname(pretrained_path(args.checkpoint)), "samples.npz")))
+        rows["benchmark (stored test samples)"] = _scores(params, config, stored, args.fraction, args.radius)
+    for split in args.split:
+        draws = []
+        for r in range(args.repeats):
+            ds = open_dataset(args.root, subset=args.subset, split=split, num_points=config.data.num_points,
+                              seed=r, rotation="so3")
+            draws.append(_chunked_scores(params, config, ds, args.fraction, args.radius, args.chunk))
+        rows[f"{args.subset} ({split}, {args.repeats} draws)"] = tuple(np.concatenate(a) for a in zip(*draws))
     out = {"checkpoint": args.checkpoint, "fraction": args.fraction, "radius": args.radius, "rows": {}}
     for name, (h, s, r) in rows.items():
         out["rows"][name] = dict(parts=int(len(h)), top_precision=float(h.mean()), contact_share=float(s.mean()),
