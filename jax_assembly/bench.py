@@ -233,7 +233,7 @@ def run_matching(parts=MATCHING_PARTS, num_points=512, count=20, reps=5, hypothe
 
 
 _RSS_SCRIPT = r"""
-import json, resource, sys
+import json, sys
 sys.path.insert(0, {root!r})
 import jax
 from jax_assembly.bench import synthetic_batch
@@ -248,8 +248,20 @@ step = jit(lambda s, b: train_step(s, b, config), donate_argnums=0)
 for _ in range(2):
     state, m = step(state, batch)
 jax.block_until_ready(m)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+from jax_assembly.bench import own_peak_rss_kib
+print(own_peak_rss_kib())
 """
+
+
+def own_peak_rss_kib() -> int:
+    """This process's peak resident memory in KiB: Linux's ``VmHWM``, which starts afresh at
+    ``exec``; elsewhere ``ru_maxrss`` (on Linux that one keeps the forking parent's peak across
+    ``exec``, so a measuring subprocess would report its parent's memory)."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def _peak_rss_gb(config, B, P):
@@ -259,7 +271,7 @@ def _peak_rss_gb(config, B, P):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=1800)
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-2000:])
-    return int(out.stdout.strip().splitlines()[-1]) / 1024**2  # ru_maxrss is KiB on Linux
+    return int(out.stdout.strip().splitlines()[-1]) / 1024**2  # KiB (VmHWM, ru_maxrss on Linux)
 
 
 _QUICK_MATCHING = {"parts": (2, 3), "num_points": 32, "count": 4, "hypotheses": 8, "keep": 2}

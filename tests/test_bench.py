@@ -83,3 +83,18 @@ def test_cut_cloud_gives_voronoi_pieces_whose_walls_carry_matches():
     # the pieces do not overlap: a point's nearest point of another piece is never at distance 0
     d = np.linalg.norm(pts[:, None, :, None] - pts[None, :, None], axis=-1)                   # i, j, n, m
     assert all(d[i, j].min() > 0 for i in range(4) for j in range(4) if i != j)
+
+
+def test_a_measuring_subprocess_reports_its_own_peak_not_its_parents():
+    """``own_peak_rss_kib`` in a child of a process holding 1 GB reports the child's memory (a
+    bare interpreter: well under 200 MB); ``ru_maxrss`` there would report the parent's 1 GB."""
+    import numpy as np
+    held = np.ones(2 ** 27)  # 1 GiB, touched
+    code = ("import importlib.util, sys; spec = importlib.util.spec_from_file_location('b', sys.argv[1]); "
+            "b = importlib.util.module_from_spec(spec); spec.loader.exec_module(b); print(b.own_peak_rss_kib())")
+    out = subprocess.run([sys.executable, "-c", code, os.path.join(ROOT, "jax_assembly", "bench.py")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    child_kib = int(out.stdout.strip().splitlines()[-1])
+    assert 0 < child_kib < 200 * 1024, child_kib
+    assert held.sum() == 2 ** 27
