@@ -22,7 +22,8 @@ import time
 
 import numpy as np
 
-__all__ = ["main", "run_benchmarks", "run_matching", "cut_cloud", "synthetic_batch", "MATCHING_PARTS"]
+__all__ = ["main", "run_benchmarks", "run_matching", "cut_cloud", "synthetic_batch", "peak_rss_gb", "own_peak_rss_kib",
+           "MATCHING_PARTS"]
 
 
 def _median_time(fn, reps):
@@ -264,7 +265,9 @@ def own_peak_rss_kib() -> int:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
-def _peak_rss_gb(config, B, P):
+def peak_rss_gb(config, B, P) -> float:
+    """Peak resident memory (GB) of a fresh process that runs two training steps of ``config`` on a
+    random batch of ``B`` objects x ``P`` parts (compilation included)."""
     from .config import to_json
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     code = _RSS_SCRIPT.format(root=root, cfg=to_json(config), B=B, P=P)
@@ -345,7 +348,7 @@ def run_benchmarks(quick=False, reps=5, workdir=None, preset=None, assignments=(
     if quick:  # this process's peak (no separate process to compile again)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     else:
-        rss = _peak_rss_gb(cfg(P), B, P)
+        rss = peak_rss_gb(cfg(P), B, P)
     res["peak_rss_gb"] = {"batch": f"{B} objects x {P} parts", "train_step": rss, "separate_process": not quick}
     for k in ("train_8_parts", "train_2_parts"):
         res[k]["fraction_of_matmul_peak"] = res[k]["step_gflops_per_s"] / res["matmul_peak_gflops_per_s"]

@@ -22,7 +22,7 @@ import jax
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from common import interleaved_medians  # noqa: E402  (scripts/common.py)
 
-from jax_assembly.bench import _peak_rss_gb, synthetic_batch  # noqa: E402
+from jax_assembly.bench import peak_rss_gb, synthetic_batch  # noqa: E402
 from jax_assembly.config import Config, DataConfig  # noqa: E402
 from jax_assembly.train import create_state  # noqa: E402
 from jax_assembly.train.step import train_step  # noqa: E402
@@ -58,7 +58,7 @@ def main(argv=None):
         r["temp_gb"] = temp[c]
         r["wall_ratio"], r["cpu_ratio"] = r["wall_ms"] / base["wall_ms"], r["cpu_ms"] / base["cpu_ms"]
         if args.rss:
-            r["peak_rss_gb_8x8"] = _peak_rss_gb(_config(c, 8), 8, 8)
+            r["peak_rss_gb_8x8"] = peak_rss_gb(_config(c, 8), 8, 8)
         print(f"chunk {c:3d}: wall {r['wall_ms']:8.1f} ms ({r['wall_ratio']:.2f}x)  cpu {r['cpu_ms']:8.1f} ms "
               f"({r['cpu_ratio']:.2f}x)  temp {temp[c]:.2f} GB" +
               (f"  peak RSS 8x8 {r['peak_rss_gb_8x8']:.2f} GB" if args.rss else ""), flush=True)
