@@ -14,7 +14,7 @@ import numpy as np
 from . import geometry as g
 
 __all__ = ["rotation_loss", "translation_loss", "translation_distance_loss", "point_loss", "reconstruction_loss", "embedding_loss",
-           "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth",
+           "generator_adversarial_loss", "discriminator_adversarial_loss", "best_azimuth", "best_rotation",
            "contact_labels", "pair_contact_labels", "contact_loss",
            "SYMMETRY_TURNS", "SHARED_RADIUS", "shared_points", "turn_ratios", "self_symmetric", "best_symmetry"]
 
@@ -134,6 +134,24 @@ def best_azimuth(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, free_B):
     z, o = jnp.zeros_like(c), jnp.ones_like(c)
     Rz = jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
     return Rz[:, None] @ R_BxPx3x3, jnp.einsum("bij,bpj->bpi", Rz, t_BxPx3)
+
+
+def best_rotation(R_BxPx3x3, t_BxPx3, R_gt, t_gt, mask_BxP, free_B):
+    """For the objects flagged in ``free_B``, the predicted assembly turned as a whole (about the
+    object's origin) by the rotation that brings it closest to the ground truth; other objects
+    unchanged. For shapes with no canonical pose, whose stored frame is a random rotation: what
+    is left to compare is the parts' placement relative to each other.
+
+    The rotation ``Q`` maximises ``sum_i tr(R_gt,i^T Q R_i) + t_gt,i . Q t_i`` over the valid parts
+    (the chordal distance of all poses at once, as :func:`best_azimuth` about z only): the
+    orthogonal Procrustes solution ``Q = nearest_rotation(M^T)`` for ``M = sum_i R_i R_gt,i^T +
+    t_i t_gt,i^T``. ``Q`` carries no gradient (at the optimum the objective's derivative in it is 0).
+    """
+    m = mask_BxP.astype(R_BxPx3x3.dtype)[..., None, None]
+    M = jnp.sum((R_BxPx3x3 @ jnp.swapaxes(R_gt, -1, -2) + t_BxPx3[..., :, None] * t_gt[..., None, :]) * m, axis=1)
+    Q = g.nearest_rotation(jnp.swapaxes(jax.lax.stop_gradient(M), -1, -2))       # B x 3 x 3
+    Q = jnp.where(free_B[:, None, None], Q, jnp.eye(3, dtype=Q.dtype))
+    return Q[:, None] @ R_BxPx3x3, jnp.einsum("bij,bpj->bpi", Q, t_BxPx3)
 
 
 def _turns():

@@ -560,10 +560,40 @@ def test_resume_drops_entries_the_model_no_longer_builds(tmp_path):
     assert _trees_equal(got.opt_disc, now.opt_disc) and _trees_equal(got.rng, now.rng)
 
 
-def test_pose_free_objects_keep_only_the_terms_that_do_not_read_their_frame():
-    """``batch["pose_free"]`` masks the flagged objects out of the pose terms (here checked
-    against a numpy geodesic mean over the other objects' parts) and leaves the contact term
-    as it is; all False is the plain objective, all True leaves only the contact term."""
+def test_best_rotation_undoes_a_rotation_of_the_whole_object_as_scipy_does():
+    """A prediction that is the ground truth turned as a whole by a Haar-random rotation comes
+    back to it; on noisy predictions the rotation is scipy's ``align_vectors`` of the pose
+    columns and translations; objects not flagged come back unchanged."""
+    B, P = 4, 3
+    Rg = np.asarray(ja.geometry.random_rotation(jax.random.PRNGKey(3), (B, P)), np.float64)
+    tg = np.random.default_rng(1).normal(size=(B, P, 3))
+    turn = Rotation.random(B, random_state=2).as_matrix()
+    Rp, tp = np.einsum("bij,bpjk->bpik", turn, Rg), np.einsum("bij,bpj->bpi", turn, tg)
+    mask = np.array([[True, True, True], [True, True, False], [True, True, True], [True, True, True]])
+    free = np.array([True, True, True, False])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    R2, t2 = losses.best_rotation(f32(Rp), f32(tp), f32(Rg), f32(tg), jnp.asarray(mask), jnp.asarray(free))
+    for b in range(3):
+        np.testing.assert_allclose(np.asarray(R2)[b][mask[b]], Rg[b][mask[b]], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(t2)[b][mask[b]], tg[b][mask[b]], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(R2)[3], Rp[3], atol=1e-6)
+    # noisy predictions: the optimal rotation of the pose vectors (columns of R, and t) by scipy
+    Rn = np.asarray(ja.geometry.random_rotation(jax.random.PRNGKey(4), (B, P)), np.float64)
+    tn = np.random.default_rng(5).normal(size=(B, P, 3))
+    R3, t3 = losses.best_rotation(f32(Rn), f32(tn), f32(Rg), f32(tg), jnp.asarray(mask), jnp.ones(B, bool))
+    for b in range(B):
+        m = mask[b]
+        a = np.concatenate([np.swapaxes(Rg[b][m], -1, -2).reshape(-1, 3), tg[b][m]])
+        v = np.concatenate([np.swapaxes(Rn[b][m], -1, -2).reshape(-1, 3), tn[b][m]])
+        Q = Rotation.align_vectors(a, v)[0].as_matrix()
+        np.testing.assert_allclose(np.asarray(R3)[b][m], Q @ Rn[b][m], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(t3)[b][m], tn[b][m] @ Q.T, atol=1e-4)
+
+
+def test_pose_free_objects_are_scored_on_their_relative_placement():
+    """``batch["pose_free"]`` turns the flagged objects' predictions to their best rotation onto
+    the ground truth before the pose terms (checked against a numpy geodesic mean after scipy's
+    alignment) and leaves the contact term as it is; all False is the plain objective."""
     cfg = tiny_config()
     cfg = dataclasses.replace(cfg, model=ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16,
                                                      corr=False, rot_head="vn_svd", head_trans="vector",
@@ -579,20 +609,26 @@ def test_pose_free_objects_keep_only_the_terms_that_do_not_read_their_frame():
     for k in plain:
         np.testing.assert_allclose(float(none[k]), float(plain[k]), rtol=1e-6, err_msg=k)
     free = np.array([True, False, True, False])
-    _, (some, _) = _jit_loss(params, {**b, "pose_free": jnp.asarray(free)}, key, cfg)
-    m = np.asarray(b["mask"], bool) & ~free[:, None]
+    _, (some, aux2) = _jit_loss(params, {**b, "pose_free": jnp.asarray(free)}, key, cfg)
+    mask = np.asarray(b["mask"], bool)
     R, Rg = np.asarray(aux["rot"], np.float64), np.asarray(b["rot"], np.float64)
-    cos = (np.trace(np.swapaxes(R, -1, -2) @ Rg, axis1=-2, axis2=-1) - 1) / 2
-    want = np.arccos(np.clip(cos, -1, 1))[m].mean()
-    np.testing.assert_allclose(float(some["rot"]), want, atol=1e-4)
     t, tg = np.asarray(aux["trans"], np.float64), np.asarray(b["trans"], np.float64)
-    np.testing.assert_allclose(float(some["trans"]), np.sum((t - tg) ** 2, -1)[m].mean(), rtol=1e-4, atol=1e-7)
+    geo, sq = [], []
+    for i in range(4):
+        m = mask[i]
+        Q = np.eye(3)
+        if free[i]:
+            a = np.concatenate([np.swapaxes(Rg[i][m], -1, -2).reshape(-1, 3), tg[i][m]])
+            v = np.concatenate([np.swapaxes(R[i][m], -1, -2).reshape(-1, 3), t[i][m]])
+            Q = Rotation.align_vectors(a, v)[0].as_matrix()
+        Ri, ti = Q @ R[i][m], t[i][m] @ Q.T
+        cos = (np.trace(np.swapaxes(Ri, -1, -2) @ Rg[i][m], axis1=-2, axis2=-1) - 1) / 2
+        geo.extend(np.arccos(np.clip(cos, -1, 1)))
+        sq.extend(np.sum((ti - tg[i][m]) ** 2, -1))
+    np.testing.assert_allclose(float(some["rot"]), np.mean(geo), atol=1e-3)
+    np.testing.assert_allclose(float(some["trans"]), np.mean(sq), rtol=1e-3, atol=1e-6)
+    assert float(some["rot"]) < float(plain["rot"])  # the turn only brings flagged objects closer
     np.testing.assert_allclose(float(some["contact"]), float(plain["contact"]), rtol=1e-6)
-    _, (all_free, _) = _jit_loss(params, {**b, "pose_free": jnp.ones(4, bool)}, key, cfg)
-    for k in ("rot", "trans", "point"):
-        assert float(all_free[k]) == 0.0, k
-    assert float(all_free["contact"]) > 0.0
-    np.testing.assert_allclose(float(all_free["contact"]), float(plain["contact"]), rtol=1e-6)
 
 
 def test_batch_source_marks_the_shapes_with_no_canonical_pose():

@@ -90,9 +90,8 @@ class DatasetBatchSource:
     (``loss.azimuth_free``, see :func:`jax_assembly.losses.best_azimuth`). With ``pose_free``
     category names (by default those of ``dataset`` whose canonical pose is "none": the shape
     families, :data:`jax_assembly.data.families.FAMILY_POSE_RULES`), every batch carries
-    ``pose_free`` (bool ``[B]``): the objects whose pose terms are left out of the objective,
-    since their frame is a random rotation (see
-    :func:`jax_assembly.train.objective.generator_loss`)."""
+    ``pose_free`` (bool ``[B]``): the objects whose frame is a random rotation, scored on their
+    parts' relative placement (see :func:`jax_assembly.train.objective.generator_loss`)."""
 
     def __init__(self, dataset, batch_size: int, prefetch: int = 2, azimuth_free=(), pose_free=None):
         if len(dataset) < batch_size:

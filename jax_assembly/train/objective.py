@@ -23,10 +23,10 @@ GENERATOR_TERMS = {
     "trans": ("trans", lambda c: losses.translation_loss(c["t"], c["t_gt"], c["mask"])),
     "trans_dist": ("trans_dist", lambda c: losses.translation_distance_loss(c["t"], c["t_gt"], c["mask"])),
     "point": ("point", lambda c: losses.point_loss(c["pred_pts"], c["gt_pts"], c["mask"])),
-    "recon": ("recon", lambda c: losses.reconstruction_loss(c["recon"](), c["gt_pts"], c["mask"])),
-    "embed": ("embed", lambda c: losses.embedding_loss(c["H"], c["F_whole"], c["mask"], c["R_embed"])),
+    "recon": ("recon", lambda c: losses.reconstruction_loss(c["recon"](), c["gt_pts"], c["frame_mask"])),
+    "embed": ("embed", lambda c: losses.embedding_loss(c["H"], c["F_whole"], c["frame_mask"], c["R_embed"])),
     "adv": ("adv", lambda c: losses.generator_adversarial_loss(c["score_fake"]())),
-    "contact": ("contact", lambda c: losses.contact_loss(c["contact_logits"], c["contact_labels"](), c["part_mask"])),
+    "contact": ("contact", lambda c: losses.contact_loss(c["contact_logits"], c["contact_labels"](), c["mask"])),
 }
 
 
@@ -57,9 +57,11 @@ def generator_loss(params, batch, key, config: Config, train: bool = True):
     ``train`` picks the batch statistics (``aux["stats"]``: the updated running averages) or the
     running ones (``params["stats"]``).
 
-    With ``batch["pose_free"]`` (bool ``[B]``) the objects it marks keep only the terms that do
-    not read their frame (``contact``): their pose, point, reconstruction and embedding terms
-    are masked out, since a shape with no canonical pose is stored under a random rotation.
+    With ``batch["pose_free"]`` (bool ``[B]``) the objects it marks are shapes with no canonical
+    pose, stored under a random rotation: their predicted assembly is first turned as a whole to
+    its best rotation onto the ground truth (:func:`jax_assembly.losses.best_rotation`), so the
+    pose and point terms score the parts' relative placement; their reconstruction and embedding
+    terms, which read the canonical frame itself, are masked out.
     """
     mcfg, w = config.model, config.loss
     pts, mask = batch["points"], batch["mask"].astype(bool)
@@ -79,6 +81,8 @@ def generator_loss(params, batch, key, config: Config, train: bool = True):
     R, t = out["rot"], out["trans"]
     if "azimuth_free" in batch:
         R, t = losses.best_azimuth(R, t, batch["rot"], batch["trans"], mask, batch["azimuth_free"])
+    if "pose_free" in batch:
+        R, t = losses.best_rotation(R, t, batch["rot"], batch["trans"], mask, batch["pose_free"].astype(bool))
     if w.symmetric != "none":
         idx, valid = subsample_valid(k_sym, mask, n, min(SYMMETRY_POINTS, pts.shape[1] * n))
         R, t = losses.best_symmetry(R, t, batch["rot"], batch["trans"], take_points(gt_pts, idx), valid, mask,
@@ -91,10 +95,10 @@ def generator_loss(params, batch, key, config: Config, train: bool = True):
         idx, valid = subsample_valid(k_adv, mask, n, min(mcfg.disc_points, pts.shape[1] * n))
         fake, real = take_points(pred_pts, idx), take_points(gt_pts, idx)
         aux.update(fake=fake, real=real, valid=valid)
-    # the parts whose ground-truth frame is meaningful (all, unless some objects are pose-free)
-    pose_mask = mask & ~batch["pose_free"].astype(bool)[:, None] if "pose_free" in batch else mask
+    # the parts whose canonical frame is meaningful (all, unless some objects are pose-free)
+    frame_mask = mask & ~batch["pose_free"].astype(bool)[:, None] if "pose_free" in batch else mask
     ctx = {
-        "R": R, "t": t, "R_gt": batch["rot"], "t_gt": batch["trans"], "mask": pose_mask, "part_mask": mask,
+        "R": R, "t": t, "R_gt": batch["rot"], "t_gt": batch["trans"], "mask": mask, "frame_mask": frame_mask,
         "pred_pts": pred_pts, "gt_pts": gt_pts, "H": out["H"], "F_whole": out.get("F_whole"),
         "R_embed": R if mcfg.te_frame == "assembled" else None,
         "contact_logits": out.get("contact_logits"),
