@@ -560,6 +560,14 @@ def test_resume_drops_entries_the_model_no_longer_builds(tmp_path):
     assert _trees_equal(got.opt_disc, now.opt_disc) and _trees_equal(got.rng, now.rng)
 
 
+def _scipy_best_turn(R_Px3x3, t_Px3, R_gt, t_gt):
+    """The rotation of the whole prediction closest to the ground truth, by scipy: the
+    columns of the rotations and the translations aligned as one set of vectors."""
+    gt = np.concatenate([np.swapaxes(R_gt, -1, -2).reshape(-1, 3), t_gt])
+    pred = np.concatenate([np.swapaxes(R_Px3x3, -1, -2).reshape(-1, 3), t_Px3])
+    return Rotation.align_vectors(gt, pred)[0].as_matrix()
+
+
 def test_best_rotation_undoes_a_rotation_of_the_whole_object_as_scipy_does():
     """A prediction that is the ground truth turned as a whole by a Haar-random rotation comes
     back to it; on noisy predictions the rotation is scipy's ``align_vectors`` of the pose
@@ -583,9 +591,7 @@ def test_best_rotation_undoes_a_rotation_of_the_whole_object_as_scipy_does():
     R3, t3 = losses.best_rotation(f32(Rn), f32(tn), f32(Rg), f32(tg), jnp.asarray(mask), jnp.ones(B, bool))
     for b in range(B):
         m = mask[b]
-        a = np.concatenate([np.swapaxes(Rg[b][m], -1, -2).reshape(-1, 3), tg[b][m]])
-        v = np.concatenate([np.swapaxes(Rn[b][m], -1, -2).reshape(-1, 3), tn[b][m]])
-        Q = Rotation.align_vectors(a, v)[0].as_matrix()
+        Q = _scipy_best_turn(Rn[b][m], tn[b][m], Rg[b][m], tg[b][m])
         np.testing.assert_allclose(np.asarray(R3)[b][m], Q @ Rn[b][m], atol=1e-4)
         np.testing.assert_allclose(np.asarray(t3)[b][m], tn[b][m] @ Q.T, atol=1e-4)
 
@@ -616,11 +622,7 @@ def test_pose_free_objects_are_scored_on_their_relative_placement():
     geo, sq = [], []
     for i in range(4):
         m = mask[i]
-        Q = np.eye(3)
-        if free[i]:
-            a = np.concatenate([np.swapaxes(Rg[i][m], -1, -2).reshape(-1, 3), tg[i][m]])
-            v = np.concatenate([np.swapaxes(R[i][m], -1, -2).reshape(-1, 3), t[i][m]])
-            Q = Rotation.align_vectors(a, v)[0].as_matrix()
+        Q = _scipy_best_turn(R[i][m], t[i][m], Rg[i][m], tg[i][m]) if free[i] else np.eye(3)
         Ri, ti = Q @ R[i][m], t[i][m] @ Q.T
         cos = (np.trace(np.swapaxes(Ri, -1, -2) @ Rg[i][m], axis1=-2, axis2=-1) - 1) / 2
         geo.extend(np.arccos(np.clip(cos, -1, 1)))

@@ -99,7 +99,7 @@ class DatasetBatchSource:
         self.dataset, self.batch_size, self.prefetch = dataset, batch_size, prefetch
         self.steps_per_epoch = len(dataset) // batch_size
         self.azimuth_free = tuple(azimuth_free)
-        self.pose_free = tuple(pose_free_categories(getattr(dataset, "categories", ())) if pose_free is None else pose_free)
+        self.pose_free = tuple(pose_free_categories(dataset.categories) if pose_free is None else pose_free)
 
     def iterate(self, start_step: int):
         epoch, first = divmod(start_step, self.steps_per_epoch)

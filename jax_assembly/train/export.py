@@ -90,8 +90,7 @@ def attach_object_pose(parts_path: str, object_path: str, dest: str, overrides=(
 
     params, config = load_checkpoint(parts_path)
     obj_params, obj_config = load_checkpoint(object_path)
-    joined = obj_config.model.object_pose and "object" in obj_params["gen"]
-    if joined:  # the object stage of a joined checkpoint: its parameters, compared as an object model
+    if obj_config.model.object_pose and "object" in obj_params["gen"]:  # a joined checkpoint: its object stage
         obj_gen = obj_params["gen"]["object"]
         obj_config = dataclasses.replace(obj_config, model=dataclasses.replace(obj_config.model, object_pose=False))
     elif not obj_config.data.whole_object:
