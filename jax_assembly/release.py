@@ -9,7 +9,8 @@ k, v in module.state_dict().items()}``) of one release module into ``(params, st
 :mod:`jax_assembly.model.encoder`, the MLP pose head of :mod:`jax_assembly.model.heads`), and
 ``stats`` the batch-norm running averages in the same tree shape as the norm layers (see
 :mod:`jax_assembly.batch_norm`). :func:`to_release` is the inverse. One table per release
-module class (:data:`MODULES`) drives both. A release model's VN_DGCNN (``encoder.*``) and
+module class (:data:`MODULES`: the VN layers, VN_DGCNN, Ori_Regressor, VN_Regressor,
+MLPDecoder and the Discriminator) drives both. A release model's VN_DGCNN (``encoder.*``) and
 Ori_Regressor (``pose_predictor.*``) load with ``prefix="encoder."`` and so on; the VN_DGCNN
 gives ``{"encoder": ..., "g_proj": ...}``, the parameters ``init_params(...)["gen"]`` holds
 under those names for ``encoder="vn"``.
@@ -50,7 +51,8 @@ from . import batch_norm, geometry, graph, vn
 from .model.correlation import dense_G
 
 __all__ = ["RELEASE_EPS", "MODULES", "from_release", "to_release", "block_apply", "edge_block_apply",
-           "std_feature_apply", "vn_dgcnn_apply", "ori_regressor_apply", "mlp_decoder_apply", "release_rotation",
+           "std_feature_apply", "vn_dgcnn_apply", "ori_regressor_apply", "mlp_decoder_apply", "vn_regressor_apply",
+           "discriminator_apply", "ALIASES", "release_rotation",
            "pose_losses", "VNN_PARTS", "from_release_vnn", "to_release_vnn", "vnn_loss", "vnn_train_step"]
 
 RELEASE_EPS = 1e-9
@@ -107,6 +109,36 @@ def _ori_regressor():
                + _dense(f"{head}_head.3.", (head, "Dense_1"))])
 
 
+def _vn_regressor():
+    """VN_Regressor (``regressor='vnn'``): two VNLinear + VNLeakyReLU pairs (``fc0``/``relu0``,
+    ``fc1``/``relu1``), the rotation's VNLinear (``rot``), a VNStdFeature (``std``) and the
+    translation's Linear on its invariant features (``trans``). A release-structured tree of its
+    own: this project's VN head (:func:`jax_assembly.model.heads.vn_head_init`) takes each
+    nonlinearity's direction from the block's input and normalises, the release's from the
+    linear map's output, without a norm."""
+    return ([("fc_layers.0.map_to_feat.weight", "p", ("fc0", "w"), False),
+             ("fc_layers.1.map_to_dir.weight", "p", ("relu0", "dir"), False),
+             ("fc_layers.2.map_to_feat.weight", "p", ("fc1", "w"), False),
+             ("fc_layers.3.map_to_dir.weight", "p", ("relu1", "dir"), False),
+             ("rot_head.map_to_feat.weight", "p", ("rot", "w"), False)]
+            + _std("VnInv.", ("std",)) + _dense("trans_head.", ("trans",)))
+
+
+def _discriminator():
+    """Discriminator: the release's ``DGCNN_cls(output_channels=1)`` (``dgcnn.*``) and a tanh.
+    Its 1x1 convolutions become ``{"w": [out, in]}``, its batch norms ``bn1``..``bn7``, its
+    linear layers Dense trees (``linear1`` without a bias)."""
+    entries = []
+    for i in range(1, 6):
+        entries.append((f"dgcnn.conv{i}.0.weight", "p", (f"conv{i}", "w"), "conv2d" if i < 5 else "conv1d"))
+    for i in range(1, 8):
+        entries += _bn(f"dgcnn.bn{i}.", (f"bn{i}",), (f"bn{i}",))
+    entries.append(("dgcnn.linear1.weight", "p", ("linear1", "kernel"), True))
+    for i in range(2, 6):
+        entries += _dense(f"dgcnn.linear{i}.", (f"linear{i}",))
+    return entries
+
+
 MODULES = {
     "VNLinear": [("map_to_feat.weight", "p", ("w",), False)],
     "VNLeakyReLU": [("map_to_dir.weight", "p", ("dir",), False)],
@@ -118,8 +150,19 @@ MODULES = {
     "Ori_Regressor": _ori_regressor(),
     "MLPDecoder": _dense("fc_layers.0.", ("Dense_0",)) + _mlp_bn("fc_layers.1.", ("BatchNorm_0",))
                   + _dense("fc_layers.3.", ("Dense_1",)),
+    "VN_Regressor": _vn_regressor(),
+    "Discriminator": _discriminator(),
 }
-"""Per release module class: ``(release name, "p" | "s", tree path, transposed)`` for every array."""
+"""Per release module class: ``(release name, "p" | "s", tree path, layout)`` for every array;
+the layout is ``False`` (as stored), ``True`` (transposed: a Linear's ``[out, in]`` weight as a
+Dense kernel) or ``"conv2d"`` / ``"conv1d"`` (a 1x1 convolution's ``[out, in, 1(, 1)]`` weight
+as ``[out, in]``)."""
+
+ALIASES = {"Discriminator": {f"dgcnn.conv{i}.1.": f"dgcnn.bn{i}." for i in range(1, 6)}}
+"""Second names of the same tensors in a release state dict: ``DGCNN_cls`` registers each of
+its batch norms ``bn1``..``bn5`` twice (as an attribute and inside ``conv1``..``conv5``), and
+``state_dict()`` lists both. :func:`from_release` checks that the two agree, :func:`to_release`
+writes both (``load_state_dict`` wants every name)."""
 
 _IDENTITY = {"gamma": 1.0, "beta": 0.0, "scale": 1.0, "bias": 0.0, "mean": 0.0, "var": 1.0}
 
@@ -154,11 +197,29 @@ def from_release(state_dict, cls, prefix=""):
                 continue
             raise KeyError(f"release state dict has no {key!r} (module {cls}, prefix {prefix!r})")
         a = np.asarray(state_dict[key], np.float32)
-        _set(trees[kind], path, np.ascontiguousarray(a.T) if transpose else a)
+        for alias, target in ALIASES.get(cls, {}).items():
+            other = prefix + alias + name[len(target):] if name.startswith(target) else None
+            if other in state_dict and not np.array_equal(np.asarray(state_dict[other], np.float32), a):
+                raise ValueError(f"release state dict: {other!r} differs from {key!r}, the same tensor in {cls}")
+        _set(trees[kind], path, _from_layout(a, transpose))
     for kind, path in missing:   # identity norms, sized like the layer they normalise
         width = _norm_width(trees["p"], path[:-2] if kind == "p" else path[:-1])
         _set(trees[kind], path, np.full((width,), _IDENTITY[path[-1]], np.float32))
     return trees["p"], trees["s"]
+
+
+def _from_layout(a, layout):
+    if layout in ("conv2d", "conv1d"):
+        return a.reshape(a.shape[:2])
+    return np.ascontiguousarray(a.T) if layout else a
+
+
+def _to_layout(a, layout):
+    if layout == "conv2d":
+        return a.reshape(a.shape + (1, 1))
+    if layout == "conv1d":
+        return a.reshape(a.shape + (1,))
+    return np.ascontiguousarray(a.T) if layout else a
 
 
 def _norm_width(params, block_path):
@@ -178,9 +239,12 @@ def to_release(params, stats, cls, prefix=""):
     out = {}
     for name, kind, path, transpose in MODULES[cls]:
         a = np.asarray(_get(params if kind == "p" else stats, path), np.float32)
-        out[prefix + name] = np.ascontiguousarray(a.T) if transpose else a
+        out[prefix + name] = _to_layout(a, transpose)
         if name.endswith("running_var"):
             out[prefix + name[:-len("running_var")] + "num_batches_tracked"] = np.asarray(0, np.int64)
+    for alias, target in ALIASES.get(cls, {}).items():
+        for key in [k for k in out if k.startswith(prefix + target)]:
+            out[prefix + alias + key[len(prefix + target):]] = out[key]
     return out
 
 
@@ -278,6 +342,55 @@ def mlp_decoder_apply(params, stats, G_Bxfxf, n_points, train, mask_B=None):
     h, s = _mlp_bn_act(params["Dense_0"], params["BatchNorm_0"], stats["BatchNorm_0"], jnp.mean(G_Bxfxf, axis=1),
                        train, mask_B)
     return _dense_apply(params["Dense_1"], h).reshape(-1, n_points, 3), {"BatchNorm_0": s}
+
+
+def vn_regressor_apply(params, stats, F_BxCx3, train, mask_B=None):
+    """VN_Regressor (``regressor='vnn'``, 512 channels in): ``(r6 [B, 2, 3], t [B, 3], new_stats)``.
+
+    Two VNLinear + VNLeakyReLU (the direction from the linear map's output, no norm), the
+    rotation's two vectors from a VNLinear (not normalised: :func:`release_rotation` takes
+    them), and the translation from a Linear on the VNStdFeature's invariant features,
+    flattened as the release flattens ``[B, C, 3]``. Batch norm only in the std feature's blocks."""
+    f = F_BxCx3
+    for i in (0, 1):
+        f = vn.leaky_relu_apply(params[f"relu{i}"], vn.linear_apply(params[f"fc{i}"], f), SLOPE, eps=RELEASE_EPS)
+    r6 = vn.linear_apply(params["rot"], f)
+    inv, _, s = std_feature_apply(params["std"], stats["std"], f, train, mask_B)
+    return r6, _dense_apply(params["trans"], inv.reshape(inv.shape[0], -1)), {"std": s}
+
+
+def discriminator_apply(params, stats, pts_BxNx3, train, mask_B=None, k=20):
+    """The release's Discriminator, ``(tanh(DGCNN_cls(x)) + 1) / 2``: ``(score [B, 1], new_stats)``.
+
+    ``DGCNN_cls``: four EdgeConvs on dynamic kNN graphs (``k`` = its 20; the first on the points,
+    then on the features), each a 1x1 convolution of the edge feature ``[x_j, x_i]`` (the
+    neighbour itself, not ``x_j - x_i``: the release's ``get_graph_feature`` of ``dgcnn.py``),
+    batch norm over parts, points and neighbours, LeakyReLU 0.2 and the max over the neighbours;
+    a 1x1 convolution of the four concatenated (512 -> 128), batch norm, LeakyReLU; max and mean
+    over the points; three Linear layers (the first two with batch norm and LeakyReLU, the
+    dropout of the release left out: it is random in train mode and the identity in eval mode)
+    and two more. ``mask_B`` keeps padded clouds out of the batch statistics."""
+    knn = jax.vmap(functools.partial(graph.knn, k=k))
+    new = {}
+
+    def bn_act(i, y):
+        y, new[f"bn{i}"] = batch_norm.apply(params[f"bn{i}"], stats[f"bn{i}"], y, train, mask_B)
+        return jax.nn.leaky_relu(y, SLOPE)
+
+    x, feats = pts_BxNx3, []
+    for i in range(1, 5):
+        w = params[f"conv{i}"]["w"]                                   # [O, 2C]: neighbour half, centre half
+        c = x.shape[-1]
+        nb = jax.vmap(graph.gather_neighbors)(x @ w[:, :c].T, knn(x))  # B x N x k x O
+        x = jnp.max(bn_act(i, nb + (x @ w[:, c:].T)[:, :, None, :]), axis=2)
+        feats.append(x)
+    h = bn_act(5, jnp.concatenate(feats, axis=-1) @ params["conv5"]["w"].T)   # B x N x 128
+    h = jnp.concatenate([jnp.max(h, axis=1), jnp.mean(h, axis=1)], axis=-1)
+    h = bn_act(6, h @ params["linear1"]["kernel"])
+    h = bn_act(7, _dense_apply(params["linear2"], h))
+    for i in (3, 4, 5):
+        h = _dense_apply(params[f"linear{i}"], h)
+    return (jnp.tanh(h) + 1.0) / 2.0, new
 
 
 def release_rotation(r6_xx2x3):

@@ -21,8 +21,14 @@ transposed (1.9), its epsilon at this project's 1e-6 instead of the release's 1e
 against a tolerance of 6e-6), the batch norm with per-part statistics (this project's
 stateless ``vn.norm_apply(..., "instance")``: 0.70) or with batch statistics in eval mode (1.9),
 the edge feature ``[x_j, x_i]`` instead of ``[x_j - x_i, x_i]`` (2.7), the kNN graph without
-the point itself, and the 6D rotation with its vectors as columns (this project's MLP head's
-convention) instead of the release's rows (1.7).
+the point itself, the 6D rotation with its vectors as columns (this project's MLP head's
+convention) instead of the release's rows (1.7), the discriminator's edge feature ``[x_j - x_i,
+x_i]`` instead of its ``[x_j, x_i]`` (0.041 against 1.0e-3) and the VN regressor's invariant
+features flattened coordinate-major (0.16 against 4.0e-3).
+
+The two large modules (VN_Regressor, the Discriminator) are stored without their weights: the
+fixture records a seed and their state dicts' names, shapes and kinds, and :func:`_state_dict`
+draws them again with the fixture script's ``seeded_state`` (numpy only).
 """
 from __future__ import annotations
 
@@ -181,9 +187,29 @@ def _stats_map(cls):
     return {".".join(path): name for name, kind, path, _ in release.MODULES[cls] if kind == "s"}
 
 
-def _convert(name, cls):
+@functools.lru_cache(maxsize=1)
+def _fixture_script():
+    """``scripts/release/make_fixture.py`` as a module (numpy only here: its ``seeded_state``)."""
+    import importlib.util
+    path = os.path.join(os.path.dirname(__file__), "..", "scripts", "release", "make_fixture.py")
+    spec = importlib.util.spec_from_file_location("release_make_fixture", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _state_dict(name):
+    """The release module's initial state dict: stored (``p``), or drawn again from the seed
+    and the list the fixture records for its two large modules (``seeded_state``)."""
     e = _entry(name)
-    return release.from_release(e["p"], cls)
+    if "seeded" in e["meta"]:
+        seeded = e["meta"]["seeded"]
+        return _fixture_script().seeded_state(seeded["spec"], seeded["seed"])
+    return e["p"]
+
+
+def _convert(name, cls):
+    return release.from_release(_state_dict(name), cls)
 
 
 # ----------------------------------------------------------------------------- VN layers
@@ -364,6 +390,44 @@ def test_mlp_decoder():
                conditioning=_bn_conditioning(s), stats_map=_stats_map("MLPDecoder"))
 
 
+def test_vn_regressor():
+    """VN_Regressor (``regressor='vnn'``, 512 channels in, 2.4 M weights drawn from the
+    fixture's seed): the rotation's two vectors and the translation, train and eval mode (the
+    std feature's batch norms) in float32, the input gradient in float64 (leaky-ReLU kinks)."""
+    p, s = _convert("vn_regressor", "VN_Regressor")
+    assert p["fc0"]["w"].shape == (1024, 512) and p["trans"]["kernel"].shape == (1536, 3)
+
+    def fn(train, pr, F):
+        r6, t, new = release.vn_regressor_apply(pr[0], pr[1], F, train)
+        return [r6, t], new
+
+    io = (lambda xs: xs, lambda ys: ys)
+    kw = dict(depth=24, width=1536, conditioning=_bn_conditioning(s))
+    run_parity("vn_regressor", lambda train, F: fn(train, (p, s), F), *io, grad_inputs=(),
+               stats_map=_stats_map("VN_Regressor"), **kw)
+    run_parity64("vn_regressor", fn, (p, s), *io, **dict(kw, conditioning=_bn_conditioning(s, p)))
+
+
+def test_discriminator():
+    """The release's Discriminator (DGCNN_cls + tanh, k = 20, 0.46 M weights drawn from the
+    fixture's seed; its dropout off in the fixture's train mode): the score, train mode (batch
+    statistics over clouds, points and neighbours; the running averages) and eval mode, in
+    float32, the input gradient in float64 (max pooling and LeakyReLU kinks)."""
+    e = _entry("discriminator")
+    p, s = _convert("discriminator", "Discriminator")
+    k = e["meta"]["k"]
+
+    def fn(train, pr, pts):
+        score, new = release.discriminator_apply(pr[0], pr[1], pts, train, k=k)
+        return [score], new
+
+    io = (lambda xs: [np.transpose(xs[0], (0, 2, 1))], lambda ys: ys)
+    kw = dict(depth=24, width=512, conditioning=_bn_conditioning(s))
+    run_parity("discriminator", lambda train, pts: fn(train, (p, s), pts), *io, grad_inputs=(),
+               stats_map=_stats_map("Discriminator"), **kw)
+    run_parity64("discriminator", fn, (p, s), *io, **dict(kw, conditioning=_bn_conditioning(s, p)))
+
+
 @pytest.mark.parametrize("rot_loss", ["geo", "L1"])
 def test_pose_losses(rot_loss):
     """The release's 6D rotation (rows) and its trained losses (per-object means)."""
@@ -382,17 +446,27 @@ def test_converter_round_trip():
     for name, cls in (("vn_dgcnn", "VN_DGCNN"), ("ori_regressor", "Ori_Regressor"), ("mlp_decoder", "MLPDecoder"),
                       ("vn_std_feature", "VNStdFeature"), ("vn_batchnorm4", "VNBatchNorm"),
                       ("vn_linear_leaky_relu5", "VNLinearLeakyReLU"), ("vn_linear", "VNLinear"),
-                      ("vn_leaky_relu", "VNLeakyReLU"), ("vn_max_pool", "VNMaxPool")):
-        sd = _entry(name)["p"]
+                      ("vn_leaky_relu", "VNLeakyReLU"), ("vn_max_pool", "VNMaxPool"),
+                      ("vn_regressor", "VN_Regressor"), ("discriminator", "Discriminator")):
+        sd = _state_dict(name)
         back = release.to_release(*release.from_release(sd, cls), cls)
-        assert set(back) == set(sd), name
+        aliases = {key for key in back for alias in release.ALIASES.get(cls, {}) if key.startswith(alias)}
+        counts = {key for key in back if key.endswith("num_batches_tracked")}
+        assert set(back) - aliases - (counts if "seeded" in _entry(name)["meta"] else set()) == set(sd), name
         for key in sd:
             np.testing.assert_array_equal(back[key], np.asarray(sd[key], back[key].dtype), err_msg=f"{name} {key}")
+    # the Discriminator's batch norms under their second names (DGCNN_cls registers each twice)
+    back = release.to_release(*_convert("discriminator", "Discriminator"), "Discriminator")
+    assert back["dgcnn.conv1.0.weight"].shape == (64, 6, 1, 1) and back["dgcnn.conv5.0.weight"].shape == (128, 512, 1)
+    np.testing.assert_array_equal(back["dgcnn.conv3.1.running_var"], back["dgcnn.bn3.running_var"])
+    bad = dict(back, **{"dgcnn.conv2.1.weight": back["dgcnn.bn2.weight"] + 1.0})
+    with pytest.raises(ValueError, match="differs"):
+        release.from_release(bad, "Discriminator")
     sd = {"encoder." + k: v for k, v in _entry("vn_dgcnn")["p"].items()}
     p, _ = release.from_release(sd, "VN_DGCNN", prefix="encoder.")
     np.testing.assert_array_equal(p["g_proj"]["w"], sd["encoder.linear0.weight"])
     with pytest.raises(KeyError, match="no converter"):
-        release.from_release(sd, "VN_Regressor")
+        release.from_release(sd, "VN_Regressor_6d")
 
 
 # ----------------------------------------------------------------------------- the checks can fail
@@ -445,6 +519,42 @@ def _broken_rotation():
     return ("pose_losses_geo", fn, lambda xs: xs, lambda ys: ys, dict(depth=6, width=9, grad_inputs=(0, 1, 2, 3)))
 
 
+def _broken_discriminator_edges():
+    """The Discriminator's edge feature as DGCNN usually has it, ``[x_j - x_i, x_i]``, instead of the
+    release's ``[x_j, x_i]``: the neighbour half of each 1x1 convolution sees ``x_j - x_i``."""
+    p, s = _convert("discriminator", "Discriminator")
+    gather = graph.gather_neighbors
+
+    def fn(train, pts):
+        graph.gather_neighbors = lambda y, idx: gather(y, idx) - y[:, None, :]
+        try:
+            score, new = release.discriminator_apply(p, s, pts, train)
+        finally:
+            graph.gather_neighbors = gather
+        return [score], None
+
+    return ("discriminator", fn, lambda xs: [np.transpose(xs[0], (0, 2, 1))], lambda ys: ys,
+            dict(depth=24, width=512, conditioning=_bn_conditioning(s), grad_inputs=()))
+
+
+def _broken_vn_regressor_flatten():
+    """VN_Regressor's translation from the invariant features flattened coordinate-major
+    (``[B, 3, C]``) instead of the release's ``[B, C, 3]``."""
+    p, s = _convert("vn_regressor", "VN_Regressor")
+
+    def fn(train, F):
+        r6, _, _ = release.vn_regressor_apply(p, s, F, train)
+        f = F
+        for i in (0, 1):
+            f = vn.leaky_relu_apply(p[f"relu{i}"], vn.linear_apply(p[f"fc{i}"], f), eps=release.RELEASE_EPS)
+        inv, _, _ = release.std_feature_apply(p["std"], s["std"], f, train)
+        t = jnp.swapaxes(inv, -1, -2).reshape(inv.shape[0], -1) @ p["trans"]["kernel"] + p["trans"]["bias"]
+        return [r6, t], None
+
+    return ("vn_regressor", fn, lambda xs: xs, lambda ys: ys,
+            dict(depth=24, width=1536, conditioning=_bn_conditioning(s), grad_inputs=()))
+
+
 BROKEN = {
     "leaky ReLU slope 0.25": lambda: _broken_leaky(slope=0.25),
     "leaky ReLU direction map transposed": lambda: _broken_leaky(transpose=True),
@@ -454,6 +564,8 @@ BROKEN = {
     "edge feature [x_j, x_i] instead of [x_j - x_i, x_i]": lambda: _broken_edges(no_difference=True),
     "kNN without the point itself": lambda: _broken_edges(drop_self=True),
     "6D rotation with the vectors as columns": _broken_rotation,
+    "discriminator edge feature [x_j - x_i, x_i] instead of [x_j, x_i]": _broken_discriminator_edges,
+    "VN_Regressor translation features flattened [B, 3, C] instead of [B, C, 3]": _broken_vn_regressor_flatten,
 }
 
 

@@ -17,7 +17,10 @@ For every module the fixture holds, under ``<module>.<kind>.<name>``:
 
 * ``p``: the module's state dict before any forward pass (parameters and batch-norm
   running statistics), with random values that float16 represents exactly (they are
-  stored as float16 to keep the file small and read back as the same float32 values);
+  stored as float16 to keep the file small and read back as the same float32 values).
+  The two large modules (``VN_Regressor``, 2.4 M parameters; the ``Discriminator``, 0.46 M)
+  store no ``p``: their state dicts are drawn by :func:`seeded_state` from a seed and the
+  list of names, shapes and kinds in ``meta`` (``"seeded"``), and the tests draw them again;
 * ``x``: the inputs; ``w``: one fixed random tensor per output;
 * ``ye`` / ``ge``: outputs and input gradients of ``sum_o sum(out_o * w_o)`` in eval mode;
 * ``y`` / ``g``: the same in train mode (batch statistics), run after eval mode;
@@ -99,6 +102,48 @@ def load_release(root):
     return mods
 
 
+# ----------------------------------------------------------------------------- seeded weights
+def _kind(name, shape, is_bn):
+    """What a state-dict entry is, for :func:`seeded_state`: ``[kind, fan_in]``."""
+    leaf = name.rsplit(".", 1)[-1]
+    if leaf in ("running_mean", "running_var"):
+        return [leaf, 0]
+    if is_bn:
+        return ["bn_" + leaf, 0]
+    return ["linear", int(np.prod(shape[1:])) if len(shape) > 1 else max(int(shape[0]), 1)]
+
+
+def seeded_state(spec, seed):
+    """A state dict ``{name: float32 array}`` drawn from ``spec`` (``[[name, shape, kind, fan_in],
+    ...]``, in order) and ``seed``, in numpy only (the tests call it without torch).
+
+    The draws are the raw 64-bit outputs of ``numpy.random.PCG64(seed)`` (a fixed stream, the same
+    on every platform and numpy version), their top 10 bits ``u`` in ``[0, 1024)``, mapped to
+    values that float16 represents exactly: running means ``u / 1024``, running variances
+    ``1/4 + u / 512``, batch-norm scales ``1/2 + u / 1024`` and shifts ``(u - 512) / 2048``, linear
+    weights and biases ``(u - 512) / 512 * 2^-p`` with ``2^p`` the power of two nearest
+    ``sqrt(fan_in)``."""
+    bits = np.random.PCG64(seed)
+    out = {}
+    for name, shape, kind, fan_in in spec:
+        n = int(np.prod(shape)) if len(shape) else 1
+        u = (bits.random_raw(n) >> np.uint64(54)).astype(np.float64)
+        if kind == "running_mean":
+            v = u / 1024
+        elif kind == "running_var":
+            v = 0.25 + u / 512
+        elif kind == "bn_weight":
+            v = 0.5 + u / 1024
+        elif kind == "bn_bias":
+            v = (u - 512) / 2048
+        elif kind == "linear":
+            v = (u - 512) / 512 * 2.0 ** -round(np.log2(np.sqrt(fan_in)))
+        else:
+            raise ValueError(f"unknown kind {kind!r} of {name}")
+        out[name] = v.astype(np.float32).reshape(shape)
+    return out
+
+
 # ----------------------------------------------------------------------------- recording
 class Fixture:
     def __init__(self):
@@ -128,6 +173,21 @@ class Fixture:
                     v = (torch.rand(t.shape, generator=self.gen) * 2 - 1) / np.sqrt(fan_in)
                 t.copy_(v.half().float())
 
+    def randomise_seeded(self, module, seed):
+        """:func:`seeded_state` values for every entry of ``module``'s state dict; returns the
+        ``{"seed", "spec"}`` that draws them again (pass it to :meth:`record` as ``seeded``)."""
+        spec, seen = [], set()
+        for k, t in module.state_dict().items():   # a module registered twice appears under two names: once
+            if k.endswith("num_batches_tracked") or t.data_ptr() in seen:
+                continue
+            seen.add(t.data_ptr())
+            spec.append([k, list(t.shape), *_kind(k, t.shape, _is_bn(module, k))])
+        values = seeded_state(spec, seed)
+        with torch.no_grad():
+            for k, v in values.items():
+                module.state_dict()[k].copy_(torch.from_numpy(v))
+        return {"seed": seed, "spec": spec}
+
     def record(self, name, module, inputs, fn=None, modes=("eval", "train"), float64=False, **meta):
         """Run ``fn(*inputs)`` (default ``module(*inputs)``) and store everything under ``name``.
 
@@ -148,7 +208,8 @@ class Fixture:
         fn = fn or module
         if record:
             for k, v in module.state_dict().items():
-                self._put(f"{name}.p.{k}", v, half=not k.endswith("num_batches_tracked"))
+                if "seeded" not in meta:
+                    self._put(f"{name}.p.{k}", v, half=not k.endswith("num_batches_tracked"))
             for i, x in enumerate(inputs):
                 self._put(f"{name}.x.{i}", x)
             weights = None
@@ -294,6 +355,18 @@ def build(rel):
                    fn=lambda *a, tp=tp: pose_losses(*a, tp=tp), modes=("eval",),
                    cls="bgs + new_get_6d_rot_loss + _valid_mean (VNNModel.compute_rot_loss/compute_trans_loss)",
                    rot_loss=tp)
+
+    # --- the VN regressor (regressor='vnn'; its 512 channels are fixed in the code) and the
+    # discriminator (DGCNN_cls + tanh, k = 20 fixed): seeded weights, not stored
+    m = md.VN_Regressor(feat)
+    seeded = fix.randomise_seeded(m, SEED + 2)
+    fix.record("vn_regressor", m, [fix.randn(B * 2, 512, 3)], cls="VN_Regressor", seeded=seeded, float64=True)
+    m = md.Discriminator(N)
+    for dp in (m.dgcnn.dp1, m.dgcnn.dp2):   # dropout is random in train mode: off (p = 0), a runtime change
+        dp.p = 0.0
+    seeded = fix.randomise_seeded(m, SEED + 3)
+    fix.record("discriminator", m, [_points(fix, B + 1, N)], cls="Discriminator (DGCNN_cls, dropout p = 0)",
+               seeded=seeded, k=m.dgcnn.k, float64=True)
     return fix
 
 

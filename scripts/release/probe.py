@@ -229,12 +229,21 @@ def run(args):
             evals.append({"step": s, **e})
             print(f"step {s}: eval GD {e['gd']:.3f} PA {100 * e['pa']:.1f}% RMSE(T) {100 * e['rmse_t']:.2f}e-2",
                   flush=True)
+            _write(args, config, done, None, evals, curve, times, t_start)
     final = _evaluate(predict, eval_sets(REPEATS))
     evals.append({"step": done, **final})
     print(f"final ({final['objects']} objects): GD {final['gd']:.3f} PA {100 * final['pa']:.1f}% "
           f"RMSE(T) {100 * final['rmse_t']:.2f}e-2", flush=True)
+    _write(args, config, done, final, evals, curve, times, t_start)
+    print(f"wrote {args.out}")
+
+
+def _write(args, config, done, final, evals, curve, times, t_start):
+    """The result JSON: written at every evaluation (``final`` None, ``partial`` true) and at the end,
+    so that a run cut short keeps its curve."""
     from jax_assembly.config import to_dict
     result = {
+        "partial": final is None,
         "net": args.net, "literal": bool(getattr(args, "literal", False)), "steps": args.steps, "steps_done": done, "sets": args.set,
         "schedule": {"lr": config.train.lr, "warmup_steps": config.train.warmup_steps, "decay": config.train.schedule,
                      "final_lr_fraction": config.train.final_lr_fraction, "clip_norm": config.train.clip_norm},
@@ -250,7 +259,6 @@ def run(args):
     with open(args.out, "w") as f:
         json.dump(result, f, indent=1)
         f.write("\n")
-    print(f"wrote {args.out}")
 
 
 def plot(paths, png):
