@@ -408,6 +408,22 @@ def test_vn_regressor():
     run_parity64("vn_regressor", fn, (p, s), *io, **dict(kw, conditioning=_bn_conditioning(s, p)))
 
 
+def test_vn_regressor_is_equivariant():
+    """The ported VN_Regressor on the fixture's weights, under Haar-random rotations of its input:
+    its two rotation vectors turn with the input, its translation does not (eval mode, and train
+    mode, whose batch statistics are of invariant norms)."""
+    from jax_assembly.testing import assert_equivariant, assert_invariant
+    p, s = _convert("vn_regressor", "VN_Regressor")
+    F = jnp.asarray(_entry("vn_regressor")["x"]["0"])
+    for train in (False, True):
+        out = lambda x: release.vn_regressor_apply(p, s, x, train)
+        scale = float(jnp.max(jnp.abs(out(F)[0]))), float(jnp.max(jnp.abs(out(F)[1])))
+        assert_equivariant(lambda x: out(x)[0], F, jax.random.PRNGKey(3),
+                           atol=float32_atol(scale[0], depth=24, width=1536, conditioning=_bn_conditioning(s)))
+        assert_invariant(lambda x: out(x)[1], F, jax.random.PRNGKey(4),
+                         atol=float32_atol(scale[1], depth=24, width=1536, conditioning=_bn_conditioning(s)))
+
+
 def test_discriminator():
     """The release's Discriminator (DGCNN_cls + tanh, k = 20, 0.46 M weights drawn from the
     fixture's seed; its dropout off in the fixture's train mode): the score, train mode (batch

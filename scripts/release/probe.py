@@ -266,9 +266,11 @@ def plot(paths, png):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    longest = 0
     for i, p in enumerate(paths):
         with open(p) as f:
             r = json.load(f)
+        longest = max(longest, r["steps_done"])
         label = {"release": "release network (port)", "paper": "paper preset here"}[r["net"]]
         label += f", {r['steps_done']} of a {r['steps']}-step schedule"
         label += "".join(f", {s}" for s in r["sets"])
@@ -281,7 +283,7 @@ def plot(paths, png):
     if os.path.isfile(ref):   # the probe's own recipe run (its 1000-step schedule), 25-step means
         with open(ref) as f:
             recs = [json.loads(line) for line in f]
-        recs = [r for r in recs if r["split"] == "train" and r["step"] <= 200]
+        recs = [r for r in recs if r["split"] == "train" and r["step"] <= max(longest, 200)]
         a.plot([r["step"] for r in recs], [r["loss/rot"] for r in recs], "k--", lw=1,
                label="the probe's recipe (1000-step schedule), 25-step mean")
     a.set_xlabel("step")
