@@ -76,7 +76,37 @@ def _batches(config):
     return source, (lambda epochs: eval_batches(eval_ds, d.eval_batch_size, epochs=epochs)())
 
 
-def _fast_vnn_train_step(optimizer, mcfg):
+def _ori_regressor_layer_norm(params, stats, F_Bxfx3, train, mask_B=None):
+    """The release's Ori_Regressor with LayerNorm (per sample, flax's epsilon 1e-6) where it has
+    batch norm, as this project's MLP pose head normalises; otherwise the release's function
+    (its 6D output scaled to unit length, its rows the two vectors). Same parameter tree;
+    ``stats`` pass through unchanged."""
+    import jax
+    import jax.numpy as jnp
+
+    def dense(p, x):
+        return x @ p["kernel"] + p["bias"]
+
+    def ln_act(p, x):
+        m = jnp.mean(x, axis=-1, keepdims=True)
+        v = jnp.mean(jnp.square(x - m), axis=-1, keepdims=True)
+        return jax.nn.leaky_relu((x - m) * jax.lax.rsqrt(v + 1e-6) * p["scale"] + p["bias"], 0.2)
+
+    x = F_Bxfx3.reshape(F_Bxfx3.shape[0], -1)
+    h = ln_act(params["LayerNorm_0"], dense(params["Dense_0"], x))
+    h = ln_act(params["LayerNorm_1"], dense(params["Dense_1"], h))
+    out = {head: dense(params[head]["Dense_1"], ln_act(params[head]["LayerNorm_0"], dense(params[head]["Dense_0"], h)))
+           for head in ("rot", "trans")}
+    r6 = out["rot"] / jnp.maximum(jnp.linalg.norm(out["rot"], axis=-1, keepdims=True), 1e-12)
+    return r6.reshape(-1, 2, 3), out["trans"], stats
+
+
+def _regressor(head_norm):
+    from jax_assembly import release
+    return {"batch": release.ori_regressor_apply, "layer": _ori_regressor_layer_norm}[head_norm]
+
+
+def _fast_vnn_train_step(optimizer, mcfg, head_norm="batch"):
     """:func:`jax_assembly.release.vnn_train_step` with the VN_DGCNN's ``F`` computed by this
     project's encoder with ``model.norm="batch"`` (channels-last layout, several times faster on
     CPU; the same function: ``tests/test_norm_state.py`` compares it with
@@ -93,7 +123,7 @@ def _fast_vnn_train_step(optimizer, mcfg):
         enc = params["encoder"]["encoder"]
         F, _, s_enc = encode_parts_batch_norm(enc, {"encoder": stats["encoder"]["encoder"]}, pts.reshape(B * P, N, 3),
                                               mask, mcfg, True)
-        r6, t, s_pose = release.ori_regressor_apply(params["pose_predictor"], stats["pose_predictor"], F, True, mask)
+        r6, t, s_pose = _regressor(head_norm)(params["pose_predictor"], stats["pose_predictor"], F, True, mask)
         R = release.release_rotation(r6).reshape(B, P, 3, 3)
         rot, trans, total = release.pose_losses(R, t.reshape(B, P, 3), R_gt, t_gt, valid)
         new_enc = dict(stats["encoder"]["encoder"], **s_enc["encoder"])   # the std head's stay (F does not read it)
@@ -106,7 +136,7 @@ def _fast_vnn_train_step(optimizer, mcfg):
     return step
 
 
-def release_net(config, literal=False):
+def release_net(config, literal=False, head_norm="batch"):
     """``(params, stats, train_step, predict)`` of the ported release network at the probe's optimiser."""
     import jax
     import jax.numpy as jnp
@@ -140,7 +170,7 @@ def release_net(config, literal=False):
     if literal:
         step = jax.jit(release.vnn_train_step(opt, K_RELEASE))
     else:
-        step = jax.jit(_fast_vnn_train_step(opt, config.model))
+        step = jax.jit(_fast_vnn_train_step(opt, config.model, head_norm))
 
     @jax.jit
     def predict(params, stats, pts_BxPxNx3, mask_BxP):
@@ -153,7 +183,7 @@ def release_net(config, literal=False):
             from jax_assembly.model.norm_state import encode_parts_batch_norm
             F = encode_parts_batch_norm(params["encoder"]["encoder"], {"encoder": stats["encoder"]["encoder"]},
                                         flat - c[:, None], jnp.ones((B * P,), bool), config.model, False)[0]
-        r6, t, _ = release.ori_regressor_apply(params["pose_predictor"], stats["pose_predictor"], F, False)
+        r6, t, _ = _regressor(head_norm)(params["pose_predictor"], stats["pose_predictor"], F, False)
         R = release.release_rotation(r6)
         t = t - jnp.einsum("bij,bj->bi", R, c)
         return R.reshape(B, P, 3, 3), t.reshape(B, P, 3)
@@ -183,7 +213,10 @@ def run(args):
     batches = source.iterate(0)
     curve, evals, times = [], [], []
     if args.net == "release":
-        params, stats, opt_state, step_fn, predict_fn = release_net(config, args.literal)
+        if args.literal and args.head_norm != "batch":
+            raise SystemExit("--literal runs release.vnn_train_step itself, whose Ori_Regressor has batch norm: "
+                             "--head-norm layer needs the default (fast) path")
+        params, stats, opt_state, step_fn, predict_fn = release_net(config, args.literal, args.head_norm)
         predict = lambda pts, mask: predict_fn(params, stats, pts, mask)
 
         def one(batch):
@@ -244,7 +277,7 @@ def _write(args, config, done, final, evals, curve, times, t_start):
     from jax_assembly.config import to_dict
     result = {
         "partial": final is None,
-        "net": args.net, "literal": bool(getattr(args, "literal", False)), "steps": args.steps, "steps_done": done, "sets": args.set,
+        "net": args.net, "literal": bool(getattr(args, "literal", False)), "head_norm": args.head_norm, "steps": args.steps, "steps_done": done, "sets": args.set,
         "schedule": {"lr": config.train.lr, "warmup_steps": config.train.warmup_steps, "decay": config.train.schedule,
                      "final_lr_fraction": config.train.final_lr_fraction, "clip_norm": config.train.clip_norm},
         "command": "python scripts/release/probe.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
@@ -274,6 +307,7 @@ def plot(paths, png):
         label = {"release": "release network (port)", "paper": "paper preset here"}[r["net"]]
         label += f", {r['steps_done']} of a {r['steps']}-step schedule"
         label += "".join(f", {s}" for s in r["sets"])
+        label += ", head LayerNorm" if r.get("head_norm") == "layer" else ""
         loss = np.asarray(r["curve"]["rot"])
         w = min(10, len(loss))
         smooth = np.convolve(loss, np.ones(w) / w, mode="valid")
@@ -308,6 +342,9 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(REPO, "docs", "results", "release", "probe_release.json"))
     ap.add_argument("--plot", nargs="+", help="plot these result JSONs instead of training")
     ap.add_argument("--png", default=os.path.join(REPO, "docs", "results", "release", "probe.png"))
+    ap.add_argument("--head-norm", choices=("batch", "layer"), default="batch",
+                    help="--net release: the Ori_Regressor's norms, the release's batch norm (default) or "
+                         "LayerNorm as this project's MLP pose head has them")
     ap.add_argument("--literal", action="store_true",
                     help="--net release: release.vnn_train_step itself (the release's layout; slower) instead of "
                          "the same function with this project's encoder layout")
