@@ -298,7 +298,7 @@ def plot(paths, png):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.2 + 0.22 * (len(paths) + 1)))
     longest = 0
     for i, p in enumerate(paths):
         with open(p) as f:
@@ -326,8 +326,9 @@ def plot(paths, png):
     b.set_ylabel("eval GD (rad, fresh samples and rotations)")
     for ax in (a, b):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = a.get_legend_handles_labels()   # one legend under both panels
+    fig.legend(handles, labels, loc="lower center", fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.07 * (len(paths) + 1), 1, 1))
     fig.savefig(png, dpi=80)
     print(f"wrote {png}")
 
