@@ -396,7 +396,7 @@ def discriminator_apply(params, stats, pts_BxNx3, train, mask_B=None, k=20):
 def release_rotation(r6_xx2x3):
     """The release's rotation from its two predicted vectors (rows of ``r6``): its ``bgs``,
     Gram-Schmidt with the orthonormal vectors as *rows*, i.e. ``geometry.rotation_6d_to_matrix(r6)``
-    transposed (this project's MLP head uses the columns). The normalisations are the release's
+    transposed (this project's MLP head reads the rows too). The normalisations are the release's
     ``F.normalize``, ``v / max(|v|, 1e-12)``; ``geometry.gram_schmidt`` divides by
     ``sqrt(|v|^2 + 1e-12)`` instead, which differs by ``5e-13 / |v|^2`` relative: below a float32
     rounding, 1e-11 of a float64 rotation here (docs/research/release-parity.md, "Same run,

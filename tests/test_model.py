@@ -374,6 +374,24 @@ def test_vn_head_alone_is_equivariant(n_vectors, trans):
         assert _rel(tq, t) <= 1e-4
 
 
+
+def test_mlp_head_reads_the_rotation_rows():
+    """The MLP head's two predicted vectors are the rotation's first two rows, by hand:
+    row 0 the first vector normalised, row 1 the second with its row-0 part removed, row 2
+    their cross product (the release's convention; reading the columns fails this test)."""
+    from jax_assembly.model.heads import MLPPoseHead
+    head = MLPPoseHead((16, 8), 8)
+    H = jax.random.normal(jax.random.PRNGKey(6), (12, 3))
+    params = head.init(jax.random.PRNGKey(7), H)["params"]
+    (R, _), state = head.apply({"params": params}, H, capture_intermediates=True)
+    r6 = np.asarray(state["intermediates"]["rot"]["__call__"][0], np.float64)
+    a1, a2 = r6[:3], r6[3:]
+    b1 = a1 / np.linalg.norm(a1)
+    b2 = a2 - (b1 @ a2) * b1
+    b2 /= np.linalg.norm(b2)
+    np.testing.assert_allclose(np.asarray(R), np.stack([b1, b2, np.cross(b1, b2)]), atol=1e-5)
+    assert not np.allclose(np.asarray(R), np.stack([b1, b2, np.cross(b1, b2)]).T, atol=1e-3)
+
 @pytest.mark.parametrize("encoder", ["vn", "fa"])
 def test_whole_shape_feature_is_equivariant_and_matches_encode_whole(encoder):
     from jax_assembly.model import encode_whole

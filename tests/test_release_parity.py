@@ -22,7 +22,7 @@ against a tolerance of 6e-6), the batch norm with per-part statistics (this proj
 stateless ``vn.norm_apply(..., "instance")``: 0.70) or with batch statistics in eval mode (1.9),
 the edge feature ``[x_j, x_i]`` instead of ``[x_j - x_i, x_i]`` (2.7), the kNN graph without
 the point itself, the 6D rotation with its vectors as columns (this project's MLP head's
-convention) instead of the release's rows (1.7), the discriminator's edge feature ``[x_j - x_i,
+convention before it read the rows too) instead of the release's rows (1.7), the discriminator's edge feature ``[x_j - x_i,
 x_i]`` instead of its ``[x_j, x_i]`` (0.041 against 1.0e-3) and the VN regressor's invariant
 features flattened coordinate-major (0.16 against 4.0e-3).
 
@@ -455,6 +455,30 @@ def test_pose_losses(rot_loss):
         return [R, rot, trans, total], None
 
     run_parity(name, fn, lambda xs: xs, lambda ys: ys, depth=6, width=9, grad_inputs=(0, 1, 2, 3))
+
+
+def test_project_pose_losses_are_the_releases_at_equal_part_counts():
+    """``losses.rotation_loss + losses.translation_loss`` (means over all valid parts) is the
+    release's total (per-object means, then over objects) when every object has as many valid
+    parts, as on the probe (two each); with unequal counts it weights objects by their parts."""
+    from jax_assembly import losses
+    rng = np.random.default_rng(3)
+    R = jnp.asarray(np.stack([geometry_haar(rng) for _ in range(12)]).reshape(3, 4, 3, 3), jnp.float32)
+    R_gt = jnp.asarray(np.stack([geometry_haar(rng) for _ in range(12)]).reshape(3, 4, 3, 3), jnp.float32)
+    t, t_gt = (jnp.asarray(rng.normal(size=(3, 4, 3)), jnp.float32) for _ in range(2))
+    ours = lambda m: float(losses.rotation_loss(R, R_gt, m) + losses.translation_loss(t, t_gt, m))
+    theirs = lambda m: float(release.pose_losses(R, t, R_gt, t_gt, m)[2])
+    equal = jnp.asarray([[1, 1, 0, 0], [0, 1, 1, 0], [1, 0, 0, 1]], bool)
+    assert abs(ours(equal) - theirs(equal)) <= 1e-5 * abs(theirs(equal))
+    unequal = jnp.asarray([[1, 1, 1, 1], [0, 1, 0, 0], [1, 0, 0, 1]], bool)
+    assert abs(ours(unequal) - theirs(unequal)) > 1e-3
+
+
+def geometry_haar(rng):
+    """A Haar-random rotation (numpy): QR of a Gaussian matrix, signs fixed, det +1."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
 
 
 def test_converter_round_trip():

@@ -36,7 +36,12 @@ class MLP(nn.Module):
 
 class MLPPoseHead(nn.Module):
     """The paper's regressor on flattened ``H_i`` (``f * 3``): a shared trunk, then
-    a 6D rotation head (Gram-Schmidt) and a translation head. Not equivariant."""
+    a 6D rotation head and a translation head. Not equivariant.
+
+    The rotation's two predicted vectors are its first two *rows* (Gram-Schmidt, the third
+    row their cross product), as the release reads them and as :func:`vn_head_apply` reads its
+    equivariant vectors: the ground truth maps a part's input frame to the assembled one, so
+    its rows turn with the input (``R(Q x) = R(x) Q^T``) and its columns do not."""
 
     trunk: Sequence[int]
     hidden: int
@@ -48,7 +53,7 @@ class MLPPoseHead(nn.Module):
             x = nn.leaky_relu(nn.LayerNorm()(nn.Dense(w)(x)), 0.2)
         r6 = MLP((self.hidden,), 6, name="rot")(x)
         t = MLP((self.hidden,), 3, name="trans")(x)
-        return geometry.rotation_6d_to_matrix(r6), t
+        return jnp.swapaxes(geometry.rotation_6d_to_matrix(r6), -1, -2), t
 
 
 def vn_head_init(key, f, channels, hidden, n_vectors=2, trans="invariant"):

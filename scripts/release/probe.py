@@ -106,7 +106,17 @@ def _regressor(head_norm):
     return {"batch": release.ori_regressor_apply, "layer": _ori_regressor_layer_norm}[head_norm]
 
 
-def _fast_vnn_train_step(optimizer, mcfg, head_norm="batch"):
+def _rotation(r6, columns):
+    """The release's rotation from the regressor's 6D output, or (``columns``) its transpose: the
+    orthonormal vectors as columns, as this project's MLP head read them until ``--rot-columns``
+    showed the rows learn the probe no worse (docs/research/release-parity.md)."""
+    import jax.numpy as jnp
+    from jax_assembly import release
+    R = release.release_rotation(r6)
+    return jnp.swapaxes(R, -1, -2) if columns else R
+
+
+def _fast_vnn_train_step(optimizer, mcfg, head_norm="batch", rot_columns=False):
     """:func:`jax_assembly.release.vnn_train_step` with the VN_DGCNN's ``F`` computed by this
     project's encoder with ``model.norm="batch"`` (channels-last layout, several times faster on
     CPU; the same function: ``tests/test_norm_state.py`` compares it with
@@ -124,7 +134,7 @@ def _fast_vnn_train_step(optimizer, mcfg, head_norm="batch"):
         F, _, s_enc = encode_parts_batch_norm(enc, {"encoder": stats["encoder"]["encoder"]}, pts.reshape(B * P, N, 3),
                                               mask, mcfg, True)
         r6, t, s_pose = _regressor(head_norm)(params["pose_predictor"], stats["pose_predictor"], F, True, mask)
-        R = release.release_rotation(r6).reshape(B, P, 3, 3)
+        R = _rotation(r6, rot_columns).reshape(B, P, 3, 3)
         rot, trans, total = release.pose_losses(R, t.reshape(B, P, 3), R_gt, t_gt, valid)
         new_enc = dict(stats["encoder"]["encoder"], **s_enc["encoder"])   # the std head's stay (F does not read it)
         return total, (rot, trans, {"encoder": {"encoder": new_enc}, "pose_predictor": s_pose})
@@ -136,7 +146,7 @@ def _fast_vnn_train_step(optimizer, mcfg, head_norm="batch"):
     return step
 
 
-def release_net(config, literal=False, head_norm="batch"):
+def release_net(config, literal=False, head_norm="batch", rot_columns=False):
     """``(params, stats, train_step, predict)`` of the ported release network at the probe's optimiser."""
     import jax
     import jax.numpy as jnp
@@ -170,7 +180,7 @@ def release_net(config, literal=False, head_norm="batch"):
     if literal:
         step = jax.jit(release.vnn_train_step(opt, K_RELEASE))
     else:
-        step = jax.jit(_fast_vnn_train_step(opt, config.model, head_norm))
+        step = jax.jit(_fast_vnn_train_step(opt, config.model, head_norm, rot_columns))
 
     @jax.jit
     def predict(params, stats, pts_BxPxNx3, mask_BxP):
@@ -184,7 +194,7 @@ def release_net(config, literal=False, head_norm="batch"):
             F = encode_parts_batch_norm(params["encoder"]["encoder"], {"encoder": stats["encoder"]["encoder"]},
                                         flat - c[:, None], jnp.ones((B * P,), bool), config.model, False)[0]
         r6, t, _ = _regressor(head_norm)(params["pose_predictor"], stats["pose_predictor"], F, False)
-        R = release.release_rotation(r6)
+        R = _rotation(r6, rot_columns)
         t = t - jnp.einsum("bij,bj->bi", R, c)
         return R.reshape(B, P, 3, 3), t.reshape(B, P, 3)
 
@@ -213,10 +223,11 @@ def run(args):
     batches = source.iterate(0)
     curve, evals, times = [], [], []
     if args.net == "release":
-        if args.literal and args.head_norm != "batch":
-            raise SystemExit("--literal runs release.vnn_train_step itself, whose Ori_Regressor has batch norm: "
-                             "--head-norm layer needs the default (fast) path")
-        params, stats, opt_state, step_fn, predict_fn = release_net(config, args.literal, args.head_norm)
+        if args.literal and (args.head_norm != "batch" or args.rot_columns):
+            raise SystemExit("--literal runs release.vnn_train_step itself (batch norm in its Ori_Regressor, the "
+                             "rotation's rows): --head-norm layer and --rot-columns need the default (fast) path")
+        params, stats, opt_state, step_fn, predict_fn = release_net(config, args.literal, args.head_norm,
+                                                                    args.rot_columns)
         predict = lambda pts, mask: predict_fn(params, stats, pts, mask)
 
         def one(batch):
@@ -277,7 +288,8 @@ def _write(args, config, done, final, evals, curve, times, t_start):
     from jax_assembly.config import to_dict
     result = {
         "partial": final is None,
-        "net": args.net, "literal": bool(getattr(args, "literal", False)), "head_norm": args.head_norm, "steps": args.steps, "steps_done": done, "sets": args.set,
+        "net": args.net, "literal": bool(getattr(args, "literal", False)), "head_norm": args.head_norm,
+        "rot_columns": bool(getattr(args, "rot_columns", False)), "steps": args.steps, "steps_done": done, "sets": args.set,
         "schedule": {"lr": config.train.lr, "warmup_steps": config.train.warmup_steps, "decay": config.train.schedule,
                      "final_lr_fraction": config.train.final_lr_fraction, "clip_norm": config.train.clip_norm},
         "command": "python scripts/release/probe.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
@@ -308,6 +320,7 @@ def plot(paths, png):
         label += f", {r['steps_done']} of a {r['steps']}-step schedule"
         label += "".join(f", {s}" for s in r["sets"])
         label += ", head LayerNorm" if r.get("head_norm") == "layer" else ""
+        label += ", rotation's columns" if r.get("rot_columns") else ""
         loss = np.asarray(r["curve"]["rot"])
         w = min(10, len(loss))
         smooth = np.convolve(loss, np.ones(w) / w, mode="valid")
@@ -346,6 +359,9 @@ def main(argv=None):
     ap.add_argument("--head-norm", choices=("batch", "layer"), default="batch",
                     help="--net release: the Ori_Regressor's norms, the release's batch norm (default) or "
                          "LayerNorm as this project's MLP pose head has them")
+    ap.add_argument("--rot-columns", action="store_true",
+                    help="--net release: read the rotation's columns from the 6D output (this project's MLP head "
+                         "until it read the rows) instead of its rows (the release)")
     ap.add_argument("--literal", action="store_true",
                     help="--net release: release.vnn_train_step itself (the release's layout; slower) instead of "
                          "the same function with this project's encoder layout")
