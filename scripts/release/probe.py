@@ -289,7 +289,8 @@ def _write(args, config, done, final, evals, curve, times, t_start):
     result = {
         "partial": final is None,
         "net": args.net, "literal": bool(getattr(args, "literal", False)), "head_norm": args.head_norm,
-        "rot_columns": bool(getattr(args, "rot_columns", False)), "steps": args.steps, "steps_done": done, "sets": args.set,
+        "rot_columns": bool(getattr(args, "rot_columns", False)),
+        "mlp_rotation": "rows" if args.net == "paper" and config.model.rot_head == "mlp" else None, "steps": args.steps, "steps_done": done, "sets": args.set,
         "schedule": {"lr": config.train.lr, "warmup_steps": config.train.warmup_steps, "decay": config.train.schedule,
                      "final_lr_fraction": config.train.final_lr_fraction, "clip_norm": config.train.clip_norm},
         "command": "python scripts/release/probe.py " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
@@ -321,6 +322,8 @@ def plot(paths, png):
         label += "".join(f", {s}" for s in r["sets"])
         label += ", head LayerNorm" if r.get("head_norm") == "layer" else ""
         label += ", rotation's columns" if r.get("rot_columns") else ""
+        if r["net"] == "paper":   # files written before the MLP head read the rows have no "mlp_rotation"
+            label += f", MLP head reads the {r.get('mlp_rotation') or 'columns'}"
         loss = np.asarray(r["curve"]["rot"])
         w = min(10, len(loss))
         smooth = np.convolve(loss, np.ones(w) / w, mode="valid")
