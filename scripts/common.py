@@ -63,3 +63,17 @@ def add_ab_arguments(ap):
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--what", nargs="+", default=["train", "assemble"])
     ap.add_argument("--out", default=None)
+
+
+def open_benchmark_split(preset, root, split):
+    """The dataset split ``split`` of ``preset``'s benchmark (``root``: another folder than the
+    preset's), generating the benchmark first when its split file is missing."""
+    import dataclasses
+    from jax_assembly import presets
+    from jax_assembly.train.data import ensure_benchmark, open_split
+    cfg = presets.get(preset)
+    if root:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=root))
+    if not os.path.isfile(os.path.join(cfg.data.root, f"{cfg.data.subset_name}.{split}.txt")):
+        ensure_benchmark(cfg.data)
+    return open_split(cfg.data, split)

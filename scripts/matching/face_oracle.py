@@ -38,7 +38,6 @@ to score; the input poses are the loader's random ones.
 """
 import argparse
 import collections
-import dataclasses
 import os
 import sys
 import time
@@ -46,11 +45,10 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from common import write_json  # noqa: E402  (scripts/common.py)
+from common import open_benchmark_split, write_json  # noqa: E402  (scripts/common.py)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from jax_assembly import metrics, presets, solve  # noqa: E402
-from jax_assembly.train.data import ensure_benchmark, open_split  # noqa: E402
+from jax_assembly import metrics, solve  # noqa: E402
 
 RIGHT_RMS = 0.05
 """A pair's pose is right when it puts piece j within this RMS of its true place relative to i."""
@@ -316,12 +314,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out")
     args = p.parse_args()
-    cfg = presets.get(args.preset)
-    if args.root:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.root))
-    if not os.path.isfile(os.path.join(cfg.data.root, f"{cfg.data.subset_name}.{args.split}.txt")):
-        ensure_benchmark(cfg.data)
-    ds = open_split(cfg.data, args.split)
+    ds = open_benchmark_split(args.preset, args.root, args.split)
     idx = list(range(0, len(ds), args.every))[:args.limit] if args.limit else list(range(0, len(ds), args.every))
     result = run_geometry(ds, idx, args.eps) if args.geometry else run_assembly(ds, idx, args)
     doc = {"command": "python scripts/matching/face_oracle.py " + " ".join(sys.argv[1:]), "preset": args.preset,

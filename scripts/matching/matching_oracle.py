@@ -32,7 +32,6 @@ file is already there. ``python scripts/matching/matching_oracle.py --table FILE
 files as one markdown table (``--matcher-table FILE...``: the learned matcher's).
 """
 import argparse
-import dataclasses
 import functools
 import json
 import os
@@ -45,12 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from common import write_json  # noqa: E402  (scripts/common.py)
+from common import open_benchmark_split, write_json  # noqa: E402  (scripts/common.py)
 from jax_assembly import geometry as g
-from jax_assembly import metrics, presets
+from jax_assembly import metrics
 from jax_assembly import solve
 from jax_assembly.model import matcher as mm
-from jax_assembly.train.data import ensure_benchmark, open_split
 
 
 @functools.lru_cache(maxsize=None)
@@ -326,12 +324,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out")
     args = p.parse_args()
-    cfg = presets.get(args.preset)
-    if args.root:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=args.root))
-    if not os.path.isfile(os.path.join(cfg.data.root, f"{cfg.data.subset_name}.{args.split}.txt")):
-        ensure_benchmark(cfg.data)
-    ds = open_split(cfg.data, args.split)
+    ds = open_benchmark_split(args.preset, args.root, args.split)
     n = (len(ds) - args.start) // args.every
     n = min(args.limit, n) if args.limit else n
     rows = []
