@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax_assembly import batch_norm, graph, release, vn
+from jax_assembly import batch_norm, geometry, graph, release, vn
 from jax_assembly.config import ModelConfig
 from jax_assembly.model import init_params
 from jax_assembly.model.correlation import dense_G
@@ -463,8 +463,7 @@ def test_project_pose_losses_are_the_releases_at_equal_part_counts():
     parts, as on the probe (two each); with unequal counts it weights objects by their parts."""
     from jax_assembly import losses
     rng = np.random.default_rng(3)
-    R = jnp.asarray(np.stack([geometry_haar(rng) for _ in range(12)]).reshape(3, 4, 3, 3), jnp.float32)
-    R_gt = jnp.asarray(np.stack([geometry_haar(rng) for _ in range(12)]).reshape(3, 4, 3, 3), jnp.float32)
+    R, R_gt = (geometry.random_rotation(k, (3, 4)) for k in jax.random.split(jax.random.PRNGKey(3), 2))
     t, t_gt = (jnp.asarray(rng.normal(size=(3, 4, 3)), jnp.float32) for _ in range(2))
     ours = lambda m: float(losses.rotation_loss(R, R_gt, m) + losses.translation_loss(t, t_gt, m))
     theirs = lambda m: float(release.pose_losses(R, t, R_gt, t_gt, m)[2])
@@ -472,13 +471,6 @@ def test_project_pose_losses_are_the_releases_at_equal_part_counts():
     assert abs(ours(equal) - theirs(equal)) <= 1e-5 * abs(theirs(equal))
     unequal = jnp.asarray([[1, 1, 1, 1], [0, 1, 0, 0], [1, 0, 0, 1]], bool)
     assert abs(ours(unequal) - theirs(unequal)) > 1e-3
-
-
-def geometry_haar(rng):
-    """A Haar-random rotation (numpy): QR of a Gaussian matrix, signs fixed, det +1."""
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
 
 
 def test_converter_round_trip():
@@ -549,7 +541,6 @@ def _broken_edges(no_difference=False, drop_self=False):
 
 
 def _broken_rotation():
-    from jax_assembly import geometry
 
     def fn(train, r6, t, R_gt, t_gt, valid):
         R = geometry.rotation_6d_to_matrix(r6.reshape(r6.shape[:-2] + (6,)))   # columns, not the release's rows
