@@ -3,6 +3,7 @@ uniformly random rotations and translations of every piece, equivariant to a per
 pieces, blind to padded slots, symmetric in the pair; the dual softmax with its "no partner" slot
 and the assignment's cross-entropy against numpy references on hand-made cases; a hand-made
 assignment turned into matches; and a few optimisation steps lower the loss on a tiny batch."""
+import dataclasses
 import functools
 
 import jax
@@ -16,6 +17,9 @@ from jax_assembly.model import matcher as mm
 from jax_assembly.testing import float32_atol
 
 CFG = mm.MatcherConfig(k=8, channels=8, width=16, dim=16, layers=1, candidates=12, eps=0.12, min_touch=2)
+# the geometric self-attention (candidates' distances in 8 bins up to 3: the fixture's pieces span ~4)
+CFG_GEO = dataclasses.replace(CFG, distance_bins=8, distance_max=3.0)
+BOTH = pytest.mark.parametrize("cfg", [CFG, CFG_GEO], ids=["plain", "geometric"])
 N = 48
 # descriptors are layer-normed (scale 1), about 8 layers of sums of up to 64 terms, through a PCA frame
 # of the pieces below (second moments about 1 : 0.36 : 0.1, relative gaps >= 0.6: conditioning ~ 2)
@@ -31,13 +35,13 @@ def _pieces(P=3, seed=0):
 
 
 @functools.lru_cache(maxsize=None)
-def _params(seed=0):
-    return mm.matcher_init(jax.random.PRNGKey(seed), CFG)
+def _params(seed=0, cfg=CFG):
+    return mm.matcher_init(jax.random.PRNGKey(seed), cfg)
 
 
 @functools.lru_cache(maxsize=None)
-def _apply():
-    return jax.jit(lambda p, x, m: mm.matcher_apply(p, x, m, CFG))
+def _apply(cfg=CFG):
+    return jax.jit(lambda p, x, m: mm.matcher_apply(p, x, m, cfg))
 
 
 def _saliency_gap(out, mask):
@@ -62,16 +66,17 @@ def test_descriptors_invariant_to_random_rotations_and_translations():
         np.testing.assert_allclose(s2, sal, atol=ATOL)
 
 
-def test_assignment_invariant_to_independent_poses_of_the_pieces():
-    params, pts, mask = _params(), _pieces(3), jnp.ones(3, bool)
+@BOTH
+def test_assignment_invariant_to_independent_poses_of_the_pieces(cfg):
+    params, pts, mask = _params(cfg=cfg), _pieces(3), jnp.ones(3, bool)
     # a steeper saliency head (as a trained one is): candidate sets without near-ties at the K-th point
     params = dict(params, saliency={"w": params["saliency"]["w"] * 100.0, "b": params["saliency"]["b"]})
-    out = _apply()(params, pts, mask)
+    out = _apply(cfg)(params, pts, mask)
     assert _saliency_gap(out, mask) > 20 * ATOL   # the fixture leaves no near-tie at the K-th point
     rng = np.random.default_rng(2)
     Q = jnp.asarray(Rotation.random(3, random_state=rng).as_matrix(), jnp.float32)
     t = jnp.asarray(rng.normal(size=(3, 3)), jnp.float32)
-    out2 = _apply()(params, jnp.einsum("pij,pnj->pni", Q, pts) + t[:, None], mask)
+    out2 = _apply(cfg)(params, jnp.einsum("pij,pnj->pni", Q, pts) + t[:, None], mask)
     np.testing.assert_array_equal(out2.cand, out.cand)
     # log-probabilities: scores of width-16 dot products of descriptors, through softmaxes (Lipschitz 2)
     tol = 10 * ATOL
@@ -88,10 +93,11 @@ def _padded(seed=4):
             jnp.array([True, False, True, True, False]), np.array([0, 2, 3]))
 
 
-def test_pair_symmetry_and_permutation_of_pieces():
-    params = _params()
+@BOTH
+def test_pair_symmetry_and_permutation_of_pieces(cfg):
+    params = _params(cfg=cfg)
     _, pts, mask, _ = _padded(3)
-    out = _apply()(params, pts, mask)
+    out = _apply(cfg)(params, pts, mask)
     # (j, i) is (i, j) with the roles swapped
     np.testing.assert_allclose(np.swapaxes(out.row_log, 0, 1), np.swapaxes(out.col_log, -1, -2), atol=1e-6)
     np.testing.assert_allclose(out.touch, out.touch.T, atol=1e-6)
@@ -99,24 +105,68 @@ def test_pair_symmetry_and_permutation_of_pieces():
     assert np.all(np.isneginf(np.diag(t))) and np.all(np.isneginf(t[[1, 4]])) and np.all(np.isneginf(t[:, [1, 4]]))
     assert np.all(np.isfinite(t[[0, 0, 2], [2, 3, 3]]))
     perm = np.array([3, 0, 4, 2, 1])
-    outp = _apply()(params, pts[perm], mask[perm])
+    outp = _apply(cfg)(params, pts[perm], mask[perm])
     np.testing.assert_array_equal(outp.cand, np.asarray(out.cand)[perm])
     np.testing.assert_allclose(outp.saliency, np.asarray(out.saliency)[perm], atol=1e-6)
     np.testing.assert_allclose(outp.row_log, np.asarray(out.row_log)[perm][:, perm], atol=1e-5)
     np.testing.assert_allclose(outp.touch, np.asarray(out.touch)[perm][:, perm], atol=1e-5)
 
 
-def test_padded_pieces_are_ignored():
-    params = _params()
+@BOTH
+def test_padded_pieces_are_ignored(cfg):
+    params = _params(cfg=cfg)
     pts, pts5, mask5, keep = _padded(4)
-    out = _apply()(params, pts, jnp.ones(3, bool))
-    out5 = _apply()(params, pts5, mask5)
+    out = _apply(cfg)(params, pts, jnp.ones(3, bool))
+    out5 = _apply(cfg)(params, pts5, mask5)
     np.testing.assert_array_equal(np.asarray(out5.cand)[keep], out.cand)
     np.testing.assert_allclose(np.asarray(out5.row_log)[keep][:, keep], out.row_log, atol=1e-6)
     np.testing.assert_allclose(np.asarray(out5.touch)[keep][:, keep], out.touch, atol=1e-6)
     m5 = mm.to_matches(out5, 4, touch_threshold=0.0, min_prob=0.0)
     w = np.asarray(m5.weight)
     assert w[[1, 4]].sum() == 0 and w[:, [1, 4]].sum() == 0 and np.all(w[keep][:, keep][~np.eye(3, dtype=bool)] == 1)
+
+
+def test_distance_embedding_against_scipy():
+    from scipy.spatial.distance import cdist
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(7, 3))
+    got = np.asarray(mm.distance_embedding(jnp.asarray(pts, jnp.float32), 5, 2.0))
+    d = cdist(pts, pts)
+    centres, width = np.array([0.0, 0.5, 1.0, 1.5, 2.0]), 0.5      # by hand: 5 bins on [0, 2]
+    want = np.exp(-(((d[..., None] - centres) / width) ** 2))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_allclose(np.diagonal(got, axis1=0, axis2=1).T, np.exp(-((centres / width) ** 2))[None].repeat(7, 0),
+                               atol=1e-6)
+    # a finite gradient through the diagonal's zero distances
+    gfn = jax.grad(lambda x: jnp.sum(mm.distance_embedding(x, 5, 2.0) ** 2))
+    assert np.all(np.isfinite(np.asarray(gfn(jnp.asarray(pts, jnp.float32)))))
+
+
+def test_geometric_attention_against_numpy():
+    """One geometric self-attention block on a hand-sized case, against its formula in numpy:
+    logits q_a . (k_b + r_ab) / sqrt(D), message sum_b a_ab (v_b + r_ab)."""
+    from jax_assembly.model.matcher import _attend
+
+    rng = np.random.default_rng(6)
+    K, D, B = 5, 4, 3
+    p = {k: {"w": rng.normal(size=(D, D)).astype(np.float32)} for k in ("q", "k", "v")}
+    p["r"] = {"w": rng.normal(size=(B, D)).astype(np.float32)}
+    p["m1"] = {"w": np.eye(2 * D, dtype=np.float32), "b": np.zeros(2 * D, np.float32)}
+    p["ln"] = {"gamma": np.ones(2 * D, np.float32), "beta": np.zeros(2 * D, np.float32)}
+    p["m2"] = {"w": rng.normal(size=(2 * D, D)).astype(np.float32), "b": np.zeros(D, np.float32)}
+    x = rng.normal(size=(K, D)).astype(np.float32)
+    rbf = rng.uniform(size=(K, K, B)).astype(np.float32)
+    got = np.asarray(_attend(jax.tree_util.tree_map(jnp.asarray, p), jnp.asarray(x), jnp.asarray(x), jnp.asarray(rbf)))
+    q, k, v, r = x @ p["q"]["w"], x @ p["k"]["w"], x @ p["v"]["w"], rbf @ p["r"]["w"]
+    logit = np.array([[q[a] @ (k[b] + r[a, b]) for b in range(K)] for a in range(K)]) / np.sqrt(D)
+    att = np.exp(logit - logit.max(1, keepdims=True))
+    att /= att.sum(1, keepdims=True)
+    msg = np.stack([sum(att[a, b] * (v[b] + r[a, b]) for b in range(K)) for a in range(K)])
+    h = np.concatenate([x, msg], -1)
+    h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + 1e-5)
+    h = np.where(h > 0, h, 0.2 * h)
+    np.testing.assert_allclose(got, x + h @ p["m2"]["w"], rtol=1e-4, atol=1e-4)
 
 
 def test_dual_softmax_by_hand():

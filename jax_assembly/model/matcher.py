@@ -19,7 +19,11 @@ both a :class:`~.matching.Matches` that :func:`~.matching.assemble_batch` consum
 3. **Attention**: per pair, ``layers`` rounds of self-attention within each candidate set, then
    cross-attention of each set to the other (both updated from the same inputs, so ``(j, i)``
    computes exactly what ``(i, j)`` does with the roles swapped), single head, residual message
-   MLPs on ``[x, message]``.
+   MLPs on ``[x, message]``. With ``distance_bins > 0`` the self-attention is geometric: the
+   distance between two candidates of a piece (pose-invariant), expanded in Gaussian bins
+   (:func:`distance_embedding`) and mapped to ``D`` channels ``r_ab``, enters the logit as
+   ``q_a . (k_b + r_ab)`` and the message as ``v_b + r_ab``, so a candidate learns where it lies
+   among the others (its place on an interface), not only what its neighbourhood looks like.
 4. **Assignment** (:func:`dual_softmax`): scores ``S = f_i f_j^T / sqrt(D)`` between the two sets,
    bordered by a learned "no partner" score ``z``; each row is a softmax over the ``K`` points of j
    and the slot, each column over the ``K`` points of i and the slot; a match's probability is the
@@ -56,7 +60,7 @@ from .. import geometry, graph
 from .encoder import _dense, _dense_init, _fa_edge_apply, _fa_edge_init, _layer_norm, _layer_norm_init, _scalar_block_init
 from ..solve.matches import EPS, Matches, true_matches
 
-__all__ = ["MatcherConfig", "MatcherOutput", "matcher_init", "point_descriptors", "dual_softmax", "matcher_apply",
+__all__ = ["MatcherConfig", "MatcherOutput", "matcher_init", "point_descriptors", "distance_embedding", "dual_softmax", "matcher_apply",
            "to_matches", "match_batch", "matcher_loss", "save_params", "load_params", "init_encoder_from"]
 
 
@@ -67,7 +71,9 @@ class MatcherConfig:
     ``fa_width``); ``dim``: descriptor width; ``layers``: self+cross attention rounds;
     ``candidates``: ``K`` per piece; ``train_edges``: whether gradients reach the point network's two
     edge convolutions (off: they stay as initialised, e.g. from a shipped encoder, the backward
-    pass skips them, and only the point block and what follows it learn); ``eps``: radius of a true match; ``min_touch``: true matches
+    pass skips them, and only the point block and what follows it learn); ``distance_bins``,
+    ``distance_max``: the geometric self-attention's Gaussian bins on ``[0, distance_max]`` (0: plain
+    self-attention); ``eps``: radius of a true match; ``min_touch``: true matches
     (both directions) that make two pieces neighbours; loss weights ``w_*``."""
     k: int = 16
     channels: int = 16
@@ -78,6 +84,8 @@ class MatcherConfig:
     eps: float = EPS
     min_touch: int = 6
     train_edges: bool = False
+    distance_bins: int = 0
+    distance_max: float = 1.0
     w_saliency: float = 1.0
     w_touch: float = 1.0
 
@@ -99,11 +107,14 @@ class MatcherOutput(NamedTuple):
 # parameters
 
 
-def _attn_init(key, d):
-    ks = jax.random.split(key, 5)
-    return {"q": _dense_init(ks[0], d, d, bias=False), "k": _dense_init(ks[1], d, d, bias=False),
-            "v": _dense_init(ks[2], d, d, bias=False), "m1": _dense_init(ks[3], 2 * d, 2 * d),
-            "ln": _layer_norm_init(2 * d), "m2": _dense_init(ks[4], 2 * d, d)}
+def _attn_init(key, d, bins=0):
+    ks = jax.random.split(key, 6)
+    p = {"q": _dense_init(ks[0], d, d, bias=False), "k": _dense_init(ks[1], d, d, bias=False),
+         "v": _dense_init(ks[2], d, d, bias=False), "m1": _dense_init(ks[3], 2 * d, 2 * d),
+         "ln": _layer_norm_init(2 * d), "m2": _dense_init(ks[4], 2 * d, d)}
+    if bins:
+        p["r"] = _dense_init(ks[5], bins, d, bias=False)
+    return p
 
 
 def matcher_init(key, cfg: MatcherConfig):
@@ -119,7 +130,7 @@ def matcher_init(key, cfg: MatcherConfig):
         "touch_in": _dense_init(ks[6], d, d),
         "touch_out": _dense_init(ks[7], 2 * d + 1, 1),
         "dustbin": jnp.asarray(1.0, jnp.float32),
-        "self": [_attn_init(ks[8 + 2 * i], d) for i in range(cfg.layers)],
+        "self": [_attn_init(ks[8 + 2 * i], d, cfg.distance_bins) for i in range(cfg.layers)],
         "cross": [_attn_init(ks[9 + 2 * i], d) for i in range(cfg.layers)],
     }
     # the message MLPs start near zero: every attention block starts near the identity
@@ -214,12 +225,33 @@ def point_descriptors(params, pts_Nx3, cfg: MatcherConfig):
     return desc, sal
 
 
-def _attend(p, x_KxD, y_MxD):
-    """``x`` updated by one attention over ``y`` (residual MLP on ``[x, message]``)."""
+def distance_embedding(pts_Kx3, bins: int, dmax: float):
+    """Gaussian bins of the pairwise distances of ``pts``: ``[K, K, bins]``, bin ``b`` centred at
+    ``b * dmax / (bins - 1)`` with that spacing as its width, ``exp(-((d - c_b) / width)^2)``.
+    Invariant to a rotation and a translation of ``pts``; the gradient of ``d`` at ``d = 0`` (the
+    diagonal) is held at zero."""
+    diff = pts_Kx3[:, None] - pts_Kx3[None, :]
+    d2 = jnp.sum(diff * diff, -1)
+    d = jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)) * (d2 > 0)
+    width = dmax / max(bins - 1, 1)
+    centres = jnp.arange(bins, dtype=pts_Kx3.dtype) * width
+    return jnp.exp(-(((d[..., None] - centres) / width) ** 2))
+
+
+def _attend(p, x_KxD, y_MxD, rbf_KxMxB=None):
+    """``x`` updated by one attention over ``y`` (residual MLP on ``[x, message]``); with
+    ``rbf`` (a self-attention's :func:`distance_embedding`) the geometric form of the module
+    docstring, stage 3."""
     d = x_KxD.shape[-1]
     q, k, v = x_KxD @ p["q"]["w"], y_MxD @ p["k"]["w"], y_MxD @ p["v"]["w"]
-    a = jax.nn.softmax(q @ k.T / math.sqrt(d), -1)
-    h = jnp.concatenate([x_KxD, a @ v], -1)
+    if rbf_KxMxB is None:
+        a = jax.nn.softmax(q @ k.T / math.sqrt(d), -1)
+        msg = a @ v
+    else:
+        r = rbf_KxMxB @ p["r"]["w"]                                                     # K x M x D
+        a = jax.nn.softmax((q @ k.T + jnp.einsum("kd,kmd->km", q, r)) / math.sqrt(d), -1)
+        msg = a @ v + jnp.einsum("km,kmd->kd", a, r)
+    h = jnp.concatenate([x_KxD, msg], -1)
     h = jax.nn.leaky_relu(_layer_norm(h @ p["m1"]["w"] + p["m1"]["b"], p["ln"]), 0.2)
     return x_KxD + h @ p["m2"]["w"] + p["m2"]["b"]
 
@@ -237,9 +269,9 @@ def dual_softmax(S_KxM, z):
     return row, col
 
 
-def _pair(params, xi_KxD, xj_KxD, z):
+def _pair(params, xi_KxD, xj_KxD, z, gi=None, gj=None):
     for ps, pc in zip(params["self"], params["cross"]):
-        xi, xj = _attend(ps, xi_KxD, xi_KxD), _attend(ps, xj_KxD, xj_KxD)
+        xi, xj = _attend(ps, xi_KxD, xi_KxD, gi), _attend(ps, xj_KxD, xj_KxD, gj)
         xi_KxD, xj_KxD = _attend(pc, xi, xj), _attend(pc, xj, xi)
     fi = xi_KxD @ params["final"]["w"] + params["final"]["b"]
     fj = xj_KxD @ params["final"]["w"] + params["final"]["b"]
@@ -261,8 +293,14 @@ def matcher_apply(params, points_PxNx3, mask_P, cfg: MatcherConfig) -> MatcherOu
     _, cand = jax.lax.top_k(jax.lax.stop_gradient(sal), cfg.candidates)                # P x K
     x = jnp.take_along_axis(desc, cand[..., None], axis=1)                             # P x K x D
     z = params["dustbin"]
-    pair = lambda xi, xj: _pair(params, xi, xj, z)
-    row, col, touch = jax.vmap(jax.vmap(pair, (None, 0)), (0, None))(x, x)
+    if cfg.distance_bins:
+        cp = jnp.take_along_axis(points_PxNx3, cand[..., None], axis=1)                # P x K x 3
+        g = jax.vmap(lambda c: distance_embedding(c, cfg.distance_bins, cfg.distance_max))(cp)
+        pair = lambda xi, xj, gi, gj: _pair(params, xi, xj, z, gi, gj)
+        row, col, touch = jax.vmap(jax.vmap(pair, (None, 0, None, 0)), (0, None, 0, None))(x, x, g, g)
+    else:
+        pair = lambda xi, xj: _pair(params, xi, xj, z)
+        row, col, touch = jax.vmap(jax.vmap(pair, (None, 0)), (0, None))(x, x)
     m = mask_P.astype(bool)
     valid = m[:, None] & m[None, :] & ~jnp.eye(m.shape[0], dtype=bool)
     return MatcherOutput(cand.astype(jnp.int32), sal, row, col, jnp.where(valid, touch, -jnp.inf))
