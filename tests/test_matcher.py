@@ -143,6 +143,56 @@ def test_distance_embedding_against_scipy():
     assert np.all(np.isfinite(np.asarray(gfn(jnp.asarray(pts, jnp.float32)))))
 
 
+def _surface_pieces(P=3, seed=0):
+    """``P`` clouds on ellipsoid surfaces (every small neighbourhood nearly planar: a well-defined
+    normal), each in a Haar-random pose."""
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(P, N, 3))
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    pts = u * np.array([1.0, 0.6, 0.4])
+    pts = pts @ Rotation.random(P, random_state=rng).as_matrix().transpose(0, 2, 1)
+    return jnp.asarray(pts, jnp.float32)
+
+
+def test_local_geometry_by_hand_and_invariant():
+    # a square grid in the plane z = 0: every normal is +-z, so |n_p . d| = |n_q . d| = 0 and |n_p . n_q| = 1
+    g = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0)), -1).reshape(-1, 2) * 0.1
+    grid = np.concatenate([g, np.zeros((25, 1))], 1)
+    ppf, shape = mm.local_geometry(jnp.asarray(grid, jnp.float32), 5)
+    ppf, shape = np.asarray(ppf), np.asarray(shape)
+    centre = 12                                  # (0.2, 0.2): itself and its 4 neighbours at 0.1
+    np.testing.assert_allclose(np.sort(ppf[centre, :, 0]), [0, 0.1, 0.1, 0.1, 0.1], atol=1e-6)
+    np.testing.assert_allclose(ppf[..., 1:3], 0.0, atol=1e-5)
+    np.testing.assert_allclose(ppf[..., 3], 1.0, atol=1e-5)
+    np.testing.assert_allclose(shape[centre], [0.5, 0.5, 0.0], atol=1e-5)   # the cross: equal spread in x and y
+    # any rotation and translation of a surface cloud leaves every number as it was
+    pts = _surface_pieces(1)[0]
+    fn = jax.jit(lambda x: mm.local_geometry(x, CFG.k))
+    a, b = fn(pts)
+    rng = np.random.default_rng(7)
+    Q = jnp.asarray(Rotation.random(random_state=rng).as_matrix(), jnp.float32)
+    a2, b2 = fn(pts @ Q.T + jnp.asarray(rng.normal(size=3), jnp.float32))
+    np.testing.assert_allclose(a2, a, atol=1e-4)
+    np.testing.assert_allclose(b2, b, atol=1e-4)
+
+
+def test_ppf_matcher_invariant_to_independent_poses_of_the_pieces():
+    cfg = dataclasses.replace(CFG_GEO, descriptor="ppf")
+    params = _params(cfg=cfg)
+    params = dict(params, saliency={"w": params["saliency"]["w"] * 100.0, "b": params["saliency"]["b"]})
+    pts, mask = _surface_pieces(3, seed=8), jnp.ones(3, bool)
+    out = _apply(cfg)(params, pts, mask)
+    assert _saliency_gap(out, mask) > 20 * ATOL
+    rng = np.random.default_rng(9)
+    Q = jnp.asarray(Rotation.random(3, random_state=rng).as_matrix(), jnp.float32)
+    out2 = _apply(cfg)(params, jnp.einsum("pij,pnj->pni", Q, pts) + jnp.asarray(rng.normal(size=(3, 1, 3)), jnp.float32), mask)
+    np.testing.assert_array_equal(out2.cand, out.cand)
+    np.testing.assert_allclose(out2.row_log, out.row_log, atol=10 * ATOL)
+    np.testing.assert_allclose(out2.touch, out.touch, atol=10 * ATOL)
+    with pytest.raises(ValueError, match="descriptor"):
+        mm.matcher_init(jax.random.PRNGKey(0), dataclasses.replace(CFG, descriptor="fpfh"))
+
+
 def test_geometric_attention_against_numpy():
     """One geometric self-attention block on a hand-sized case, against its formula in numpy:
     logits q_a . (k_b + r_ab) / sqrt(D), message sum_b a_ab (v_b + r_ab)."""

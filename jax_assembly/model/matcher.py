@@ -60,7 +60,7 @@ from .. import geometry, graph
 from .encoder import _dense, _dense_init, _fa_edge_apply, _fa_edge_init, _layer_norm, _layer_norm_init, _scalar_block_init
 from ..solve.matches import EPS, Matches, true_matches
 
-__all__ = ["MatcherConfig", "MatcherOutput", "matcher_init", "point_descriptors", "distance_embedding", "dual_softmax", "matcher_apply",
+__all__ = ["MatcherConfig", "MatcherOutput", "matcher_init", "point_descriptors", "local_geometry", "distance_embedding", "dual_softmax", "matcher_apply",
            "to_matches", "match_batch", "matcher_loss", "save_params", "load_params", "init_encoder_from"]
 
 
@@ -73,7 +73,9 @@ class MatcherConfig:
     edge convolutions (off: they stay as initialised, e.g. from a shipped encoder, the backward
     pass skips them, and only the point block and what follows it learn); ``distance_bins``,
     ``distance_max``: the geometric self-attention's Gaussian bins on ``[0, distance_max]`` (0: plain
-    self-attention); ``eps``: radius of a true match; ``min_touch``: true matches
+    self-attention); ``descriptor``: ``"fa"`` (the frame-averaged point network) or ``"ppf"``
+    (:func:`local_geometry`'s locally invariant point-pair features through a shared MLP, max-pooled
+    over the ``k`` neighbours); ``eps``: radius of a true match; ``min_touch``: true matches
     (both directions) that make two pieces neighbours; loss weights ``w_*``."""
     k: int = 16
     channels: int = 16
@@ -86,6 +88,7 @@ class MatcherConfig:
     train_edges: bool = False
     distance_bins: int = 0
     distance_max: float = 1.0
+    descriptor: str = "fa"
     w_saliency: float = 1.0
     w_touch: float = 1.0
 
@@ -124,7 +127,7 @@ def matcher_init(key, cfg: MatcherConfig):
     params = {
         "encoder": {"edge1": _fa_edge_init(ks[0], 3, c), "edge2": _fa_edge_init(ks[1], c, c),
                     "point": _scalar_block_init(ks[2], 3 + 2 * c, w)},
-        "proj": _dense_init(ks[3], w, d), "proj_ln": _layer_norm_init(d),
+        "proj": _dense_init(ks[3], w + (3 if cfg.descriptor == "ppf" else 0), d), "proj_ln": _layer_norm_init(d),
         "saliency": _dense_init(ks[4], d, 1),
         "final": _dense_init(ks[5], d, d),
         "touch_in": _dense_init(ks[6], d, d),
@@ -133,6 +136,11 @@ def matcher_init(key, cfg: MatcherConfig):
         "self": [_attn_init(ks[8 + 2 * i], d, cfg.distance_bins) for i in range(cfg.layers)],
         "cross": [_attn_init(ks[9 + 2 * i], d) for i in range(cfg.layers)],
     }
+    if cfg.descriptor == "ppf":
+        kp = jax.random.split(ks[2], 2)
+        params["ppf"] = {"l1": _dense_init(kp[0], 4, w), "ln": _layer_norm_init(w), "l2": _dense_init(kp[1], w, w)}
+    elif cfg.descriptor != "fa":
+        raise ValueError(f"descriptor must be 'fa' or 'ppf', got {cfg.descriptor!r}")
     # the message MLPs start near zero: every attention block starts near the identity
     for blk in params["self"] + params["cross"]:
         blk["m2"]["w"] = blk["m2"]["w"] * 0.1
@@ -198,11 +206,54 @@ def load_params(path):
 # the network
 
 
+def local_geometry(pts_Nx3, k: int):
+    """Locally invariant geometry of every point's ``k`` nearest neighbours (self included):
+    ``(ppf [N, k, 4], shape [N, 3])``. With ``n_p`` the normal of p's neighbourhood (the
+    eigenvector of its covariance with the smallest eigenvalue), for each neighbour q at
+    ``d = q - p``: ``(|d|, |n_p . d| / |d|, |n_q . d| / |d|, |n_p . n_q|)`` (absolute values: a
+    normal's sign is arbitrary; ``|d| = 0`` gives zeros), and per point the covariance's eigenvalues
+    over their sum, largest first. Unchanged by any rotation and translation of the piece, and
+    unlike the frame-averaged features, by where the patch lies or how it is turned within the
+    piece: two pieces' sides of one interface see the same numbers. A function of the input only
+    (no gradient flows into ``pts``); a neighbourhood whose two smallest eigenvalues are nearly
+    equal (a line) has an ill-defined normal."""
+    x = jax.lax.stop_gradient(pts_Nx3)
+    idx = graph.knn(x, k)
+    nb = x[idx]                                                                        # N x k x 3
+    c = nb - jnp.mean(nb, 1, keepdims=True)
+    cov = jnp.einsum("nki,nkj->nij", c, c) / k
+    lam, vec = jnp.linalg.eigh(cov)                                                    # ascending
+    normal = vec[..., 0]                                                               # N x 3
+    d = nb - x[:, None]
+    r2 = jnp.sum(d * d, -1)
+    r = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)) * (r2 > 0)
+    u = d / jnp.where(r > 0, r, 1.0)[..., None]
+    nq = normal[idx]
+    ppf = jnp.stack([r, jnp.abs(jnp.einsum("ni,nki->nk", normal, u)), jnp.abs(jnp.sum(nq * u, -1)),
+                     jnp.abs(jnp.einsum("ni,nki->nk", normal, nq))], -1)
+    shape = lam[:, ::-1] / jnp.maximum(jnp.sum(lam, -1, keepdims=True), 1e-12)
+    return jax.lax.stop_gradient(ppf), jax.lax.stop_gradient(shape)
+
+
+def _ppf_descriptors(params, pts_Nx3, cfg: MatcherConfig):
+    ppf, shape = local_geometry(pts_Nx3, cfg.k)
+    p = params["ppf"]
+    scaled = ppf * jnp.asarray([1.0 / EPS, 1.0, 1.0, 1.0], ppf.dtype)      # distances in units of the match radius
+    h = jax.nn.leaky_relu(_layer_norm(_dense(scaled, p["l1"]["w"]) + p["l1"]["b"], p["ln"]), 0.2)
+    h = jnp.max(_dense(h, p["l2"]["w"]) + p["l2"]["b"], 1)                                  # N x W
+    h = jnp.concatenate([h, shape], -1)
+    desc = _layer_norm(_dense(h, params["proj"]["w"]) + params["proj"]["b"], params["proj_ln"])
+    sal = _dense(desc, params["saliency"]["w"])[:, 0] + params["saliency"]["b"][0]
+    return desc, sal
+
+
 def point_descriptors(params, pts_Nx3, cfg: MatcherConfig):
     """Pose-invariant per-point descriptors of one piece: ``(desc [N, D], saliency [N])`` (module
     docstring, stage 1). Invariant to any rotation and translation of ``pts`` (up to float32
-    rounding and the PCA frame's conditioning: a piece whose second moments are nearly equal has
-    an ill-defined frame)."""
+    rounding and, for ``descriptor="fa"``, the PCA frame's conditioning: a piece whose second
+    moments are nearly equal has an ill-defined frame)."""
+    if cfg.descriptor == "ppf":
+        return _ppf_descriptors(params, pts_Nx3, cfg)
     x = pts_Nx3 - jnp.mean(pts_Nx3, 0)
     E, lam = geometry.pca_frame(x)
     frames = E[None] * jnp.asarray(geometry.SIGN_FLIPS, E.dtype)[:, None, :]          # 4 x 3 x 3
