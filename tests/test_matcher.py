@@ -349,3 +349,15 @@ def test_init_encoder_from_checks_widths(seed):
     bad = mm.matcher_init(jax.random.PRNGKey(seed), mm.MatcherConfig(width=8, channels=8))["encoder"]
     with pytest.raises(ValueError, match="widths"):
         mm.init_encoder_from(params, bad)
+
+
+def test_unmatched_weight_scales_the_slot_rows():
+    """``w_unmatched`` weighs the rows without a partner: at 0 the assignment term is the rows with a
+    partner alone, at 2 it adds twice the slot rows' mean."""
+    batch = [jnp.stack(a) for a in zip(_cells(3, 0), _cells(3, 1))]
+    params = _params()
+    parts = {w: mm.matcher_loss(params, *batch, dataclasses.replace(CFG, w_unmatched=w))[1] for w in (0.0, 1.0, 2.0)}
+    np.testing.assert_allclose(parts[0.0]["match"], parts[0.0]["match_pos"], rtol=1e-6)
+    neg = float(parts[1.0]["match"] - parts[1.0]["match_pos"])
+    assert neg > 0
+    np.testing.assert_allclose(float(parts[2.0]["match"]), float(parts[1.0]["match_pos"]) + 2 * neg, rtol=1e-5)

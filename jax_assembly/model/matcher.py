@@ -76,7 +76,8 @@ class MatcherConfig:
     self-attention); ``descriptor``: ``"fa"`` (the frame-averaged point network) or ``"ppf"``
     (:func:`local_geometry`'s locally invariant point-pair features through a shared MLP, max-pooled
     over the ``k`` neighbours); ``eps``: radius of a true match; ``min_touch``: true matches
-    (both directions) that make two pieces neighbours; loss weights ``w_*``."""
+    (both directions) that make two pieces neighbours; loss weights ``w_*`` (``w_unmatched``: of the rows and columns
+    without a partner, whose target is the slot)."""
     k: int = 16
     channels: int = 16
     width: int = 64
@@ -89,6 +90,7 @@ class MatcherConfig:
     distance_bins: int = 0
     distance_max: float = 1.0
     descriptor: str = "fa"
+    w_unmatched: float = 1.0
     w_saliency: float = 1.0
     w_touch: float = 1.0
 
@@ -431,7 +433,7 @@ def labels(points_PxNx3, mask_P, rot_Px3x3, trans_Px3, cand_PxK, cfg: MatcherCon
 
 def matcher_loss(params, points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cfg: MatcherConfig):
     """``(loss, parts)`` on a batch (module docstring): the assignment's cross-entropy (mean over the
-    rows and columns with a partner plus the mean over those without), plus ``w_saliency`` times the
+    rows and columns with a partner plus ``w_unmatched`` times the mean over those without), plus ``w_saliency`` times the
     saliency's and ``w_touch`` times the touch score's mean binary cross-entropy."""
     def one(pts, mask, R, t):
         out = matcher_apply(params, pts, mask, cfg)
@@ -447,7 +449,7 @@ def matcher_loss(params, points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cfg
 
     sums, sal, tch = jax.vmap(one)(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3)
     pos_sum, pos_n, neg_sum, neg_n = (jnp.sum(x) for x in sums)
-    match = pos_sum / jnp.maximum(pos_n, 1.0) + neg_sum / jnp.maximum(neg_n, 1.0)
+    match = pos_sum / jnp.maximum(pos_n, 1.0) + cfg.w_unmatched * neg_sum / jnp.maximum(neg_n, 1.0)
     sal_l = jnp.sum(sal[0]) / jnp.maximum(jnp.sum(sal[1]), 1.0)
     touch_l = jnp.sum(tch[0]) / jnp.maximum(jnp.sum(tch[1]), 1.0)
     loss = match + cfg.w_saliency * sal_l + cfg.w_touch * touch_l

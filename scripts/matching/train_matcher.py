@@ -62,6 +62,7 @@ def main():
     p.add_argument("--distance-bins", type=int, default=0, help="geometric self-attention: Gaussian bins of the candidates' distances (0: off)")
     p.add_argument("--distance-max", type=float, default=1.0, help="largest bin centre of --distance-bins")
     p.add_argument("--descriptor", default="fa", choices=["fa", "ppf"], help="point descriptors (MatcherConfig.descriptor)")
+    p.add_argument("--w-unmatched", type=float, default=1.0, help="weight of the rows without a partner (their target: the slot)")
     p.add_argument("--train-edges", action="store_true", help="also train the point network's edge convolutions")
     p.add_argument("--init-encoder", default="", help="a shipped checkpoint (or run) whose encoder starts the point network")
     p.add_argument("--log-every", type=int, default=20)
@@ -80,7 +81,7 @@ def main():
     cfg = mm.MatcherConfig(k=args.k, channels=args.channels, width=args.width, dim=args.dim, layers=args.layers,
                            candidates=args.candidates, train_edges=args.train_edges,
                            distance_bins=args.distance_bins, distance_max=args.distance_max,
-                           descriptor=args.descriptor)
+                           descriptor=args.descriptor, w_unmatched=args.w_unmatched)
     params = mm.matcher_init(jax.random.PRNGKey(args.seed), cfg)
     if args.init_encoder and args.descriptor == "fa":
         import jax_assembly as ja
