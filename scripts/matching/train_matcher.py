@@ -47,7 +47,7 @@ def main():
     p.add_argument("--preset", default="fracture")
     p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
     p.add_argument("--split", default="train")
-    p.add_argument("--limit", type=int, default=0, help="use only the first LIMIT samples of the split (0: all)")
+    p.add_argument("--limit", type=int, default=0, help="use only the first LIMIT shapes of the split, all their samples (0: all)")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--steps", type=int, default=100000)
     p.add_argument("--minutes", type=float, default=35.0)
