@@ -191,6 +191,9 @@ def test_ppf_matcher_invariant_to_independent_poses_of_the_pieces():
     np.testing.assert_allclose(out2.touch, out.touch, atol=10 * ATOL)
     with pytest.raises(ValueError, match="descriptor"):
         mm.matcher_init(jax.random.PRNGKey(0), dataclasses.replace(CFG, descriptor="fpfh"))
+    assert "encoder" not in params                     # no frame-averaged point network to carry
+    with pytest.raises(ValueError, match="no point network"):
+        mm.init_encoder_from(params, _params()["encoder"])
 
 
 def test_geometric_attention_against_numpy():

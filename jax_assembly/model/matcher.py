@@ -127,8 +127,6 @@ def matcher_init(key, cfg: MatcherConfig):
     c, w, d = cfg.channels, cfg.width, cfg.dim
     ks = jax.random.split(key, 8 + 2 * cfg.layers)
     params = {
-        "encoder": {"edge1": _fa_edge_init(ks[0], 3, c), "edge2": _fa_edge_init(ks[1], c, c),
-                    "point": _scalar_block_init(ks[2], 3 + 2 * c, w)},
         "proj": _dense_init(ks[3], w + (3 if cfg.descriptor == "ppf" else 0), d), "proj_ln": _layer_norm_init(d),
         "saliency": _dense_init(ks[4], d, 1),
         "final": _dense_init(ks[5], d, d),
@@ -138,10 +136,13 @@ def matcher_init(key, cfg: MatcherConfig):
         "self": [_attn_init(ks[8 + 2 * i], d, cfg.distance_bins) for i in range(cfg.layers)],
         "cross": [_attn_init(ks[9 + 2 * i], d) for i in range(cfg.layers)],
     }
-    if cfg.descriptor == "ppf":
+    if cfg.descriptor == "fa":
+        params["encoder"] = {"edge1": _fa_edge_init(ks[0], 3, c), "edge2": _fa_edge_init(ks[1], c, c),
+                             "point": _scalar_block_init(ks[2], 3 + 2 * c, w)}
+    elif cfg.descriptor == "ppf":
         kp = jax.random.split(ks[2], 2)
         params["ppf"] = {"l1": _dense_init(kp[0], 4, w), "ln": _layer_norm_init(w), "l2": _dense_init(kp[1], w, w)}
-    elif cfg.descriptor != "fa":
+    else:
         raise ValueError(f"descriptor must be 'fa' or 'ppf', got {cfg.descriptor!r}")
     # the message MLPs start near zero: every attention block starts near the identity
     for blk in params["self"] + params["cross"]:
@@ -152,6 +153,8 @@ def matcher_init(key, cfg: MatcherConfig):
 def init_encoder_from(params, encoder_params):
     """``params`` with the point network taken from a frame-averaged encoder's parameters
     (``edge1``, ``edge2``, ``point``; same widths), e.g. a shipped checkpoint's ``encoder``."""
+    if "encoder" not in params:
+        raise ValueError("this matcher has no point network to start (descriptor='ppf')")
     enc = {k: jax.tree_util.tree_map(jnp.asarray, encoder_params[k]) for k in ("edge1", "edge2", "point")}
     shapes = lambda t: jax.tree_util.tree_map(jnp.shape, t)
     if shapes(enc) != shapes(params["encoder"]):
@@ -227,8 +230,7 @@ def local_geometry(pts_Nx3, k: int):
     lam, vec = jnp.linalg.eigh(cov)                                                    # ascending
     normal = vec[..., 0]                                                               # N x 3
     d = nb - x[:, None]
-    r2 = jnp.sum(d * d, -1)
-    r = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)) * (r2 > 0)
+    r = jnp.linalg.norm(d, axis=-1)                          # no gradient flows here: no safe norm needed
     u = d / jnp.where(r > 0, r, 1.0)[..., None]
     nq = normal[idx]
     ppf = jnp.stack([r, jnp.abs(jnp.einsum("ni,nki->nk", normal, u)), jnp.abs(jnp.sum(nq * u, -1)),
@@ -285,7 +287,7 @@ def distance_embedding(pts_Kx3, bins: int, dmax: float):
     diagonal) is held at zero."""
     diff = pts_Kx3[:, None] - pts_Kx3[None, :]
     d2 = jnp.sum(diff * diff, -1)
-    d = jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)) * (d2 > 0)
+    d = jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)) * (d2 > 0)      # exactly 0 on the diagonal, a zero gradient there
     width = dmax / max(bins - 1, 1)
     centres = jnp.arange(bins, dtype=pts_Kx3.dtype) * width
     return jnp.exp(-(((d[..., None] - centres) / width) ** 2))
@@ -346,14 +348,12 @@ def matcher_apply(params, points_PxNx3, mask_P, cfg: MatcherConfig) -> MatcherOu
     _, cand = jax.lax.top_k(jax.lax.stop_gradient(sal), cfg.candidates)                # P x K
     x = jnp.take_along_axis(desc, cand[..., None], axis=1)                             # P x K x D
     z = params["dustbin"]
+    g = None                                                   # None: plain self-attention (an empty pytree to vmap)
     if cfg.distance_bins:
         cp = jnp.take_along_axis(points_PxNx3, cand[..., None], axis=1)                # P x K x 3
         g = jax.vmap(lambda c: distance_embedding(c, cfg.distance_bins, cfg.distance_max))(cp)
-        pair = lambda xi, xj, gi, gj: _pair(params, xi, xj, z, gi, gj)
-        row, col, touch = jax.vmap(jax.vmap(pair, (None, 0, None, 0)), (0, None, 0, None))(x, x, g, g)
-    else:
-        pair = lambda xi, xj: _pair(params, xi, xj, z)
-        row, col, touch = jax.vmap(jax.vmap(pair, (None, 0)), (0, None))(x, x)
+    pair = lambda xi, xj, gi, gj: _pair(params, xi, xj, z, gi, gj)
+    row, col, touch = jax.vmap(jax.vmap(pair, (None, 0, None, 0)), (0, None, 0, None))(x, x, g, g)
     m = mask_P.astype(bool)
     valid = m[:, None] & m[None, :] & ~jnp.eye(m.shape[0], dtype=bool)
     return MatcherOutput(cand.astype(jnp.int32), sal, row, col, jnp.where(valid, touch, -jnp.inf))

@@ -83,7 +83,9 @@ def main():
                            distance_bins=args.distance_bins, distance_max=args.distance_max,
                            descriptor=args.descriptor, w_unmatched=args.w_unmatched)
     params = mm.matcher_init(jax.random.PRNGKey(args.seed), cfg)
-    if args.init_encoder and args.descriptor == "fa":
+    if args.init_encoder and args.descriptor != "fa":
+        p.error("--init-encoder starts the frame-averaged point network; --descriptor ppf has none")
+    if args.init_encoder:
         import jax_assembly as ja
         enc_params, _ = ja.load_checkpoint(args.init_encoder)
         params = mm.init_encoder_from(params, enc_params["gen"]["encoder"])
