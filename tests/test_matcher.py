@@ -364,3 +364,29 @@ def test_unmatched_weight_scales_the_slot_rows():
     neg = float(parts[1.0]["match"] - parts[1.0]["match_pos"])
     assert neg > 0
     np.testing.assert_allclose(float(parts[2.0]["match"]), float(parts[1.0]["match_pos"]) + 2 * neg, rtol=1e-5)
+
+
+def test_contact_candidates_against_numpy_and_given_candidates_in_the_loss():
+    """``contact_candidates``: per piece its points within ``eps`` of another piece in the assembled
+    frame, lowest indices first, then its lowest-indexed others (a numpy reference); the loss with
+    the saliency's own top K given as ``cand`` is the loss without, and given the contact points it
+    is finite with rows that have partners."""
+    pts, mask, rot, trans = _cells(3, 0)
+    K = CFG.candidates
+    cand = np.asarray(mm.contact_candidates(pts, mask, rot, trans, K, CFG.eps))
+    posed = np.einsum("pij,pnj->pni", np.asarray(rot), np.asarray(pts)) + np.asarray(trans)[:, None]
+    for i in range(3):
+        d = np.min([np.linalg.norm(posed[i][:, None] - posed[j][None], axis=-1).min(1) for j in range(3) if j != i], 0)
+        contact = np.where(d < CFG.eps)[0]
+        assert contact.size > 0
+        want = np.concatenate([contact, np.setdiff1d(np.arange(N), contact)])[:K]
+        np.testing.assert_array_equal(cand[i], want)
+    batch = [jnp.stack(a) for a in zip(_cells(3, 0), _cells(3, 1))]
+    params = _params()
+    out = jax.vmap(lambda x, m: mm.matcher_apply(params, x, m, CFG))(batch[0], batch[1])
+    own = mm.matcher_loss(params, *batch, CFG)[0]
+    given = mm.matcher_loss(params, *batch, CFG, out.cand)[0]
+    np.testing.assert_allclose(float(given), float(own), rtol=1e-6)
+    cc = jax.vmap(lambda *a: mm.contact_candidates(*a, K, CFG.eps))(*batch)
+    loss, parts = mm.matcher_loss(params, *batch, CFG, cc)
+    assert np.isfinite(float(loss)) and float(parts["match_pos"]) > 0

@@ -60,7 +60,7 @@ from .. import geometry, graph
 from .encoder import _dense, _dense_init, _fa_edge_apply, _fa_edge_init, _layer_norm, _layer_norm_init, _scalar_block_init
 from ..solve.matches import EPS, Matches, true_matches
 
-__all__ = ["MatcherConfig", "MatcherOutput", "matcher_init", "point_descriptors", "local_geometry", "distance_embedding", "dual_softmax", "matcher_apply",
+__all__ = ["MatcherConfig", "MatcherOutput", "matcher_init", "contact_candidates", "point_descriptors", "local_geometry", "distance_embedding", "dual_softmax", "matcher_apply",
            "to_matches", "match_batch", "matcher_loss", "save_params", "load_params", "init_encoder_from"]
 
 
@@ -340,12 +340,28 @@ def _pair(params, xi_KxD, xj_KxD, z, gi=None, gj=None):
     return row, col, touch
 
 
-def matcher_apply(params, points_PxNx3, mask_P, cfg: MatcherConfig) -> MatcherOutput:
+def contact_candidates(points_PxNx3, mask_P, rot_Px3x3, trans_Px3, k: int, eps: float = EPS):
+    """``[P, k]`` point indices per piece: its points within ``eps`` of another piece in the
+    assembled frame (the true contact points, which only a training sample has), the lowest indices
+    first, filled up with its lowest-indexed other points. A candidate choice for studies of the
+    assignment alone (:func:`matcher_apply`'s ``cand``), with the saliency out of the question."""
+    tm = true_matches(points_PxNx3, mask_P, rot_Px3x3, trans_Px3, eps=eps)
+    contact = jnp.sum(tm.weight, 1) > 0                                                  # P x N
+    N = points_PxNx3.shape[1]
+    score = contact.astype(jnp.float32) * N - jnp.arange(N, dtype=jnp.float32)
+    return jax.lax.top_k(score, k)[1].astype(jnp.int32)
+
+
+def matcher_apply(params, points_PxNx3, mask_P, cfg: MatcherConfig, cand_PxK=None) -> MatcherOutput:
     """The matcher on one sample (module docstring, stages 1-5): a :class:`MatcherOutput`. Pairs
     of a piece with itself or with a padded slot get ``touch = -inf`` (their assignments are
-    computed but mean nothing)."""
+    computed but mean nothing). ``cand_PxK``: the candidates' point indices (``K`` of them per piece,
+    e.g. :func:`contact_candidates`) in place of the saliency's top ``cfg.candidates``."""
     desc, sal = jax.vmap(lambda p: point_descriptors(params, p, cfg))(points_PxNx3)   # P x N x D, P x N
-    _, cand = jax.lax.top_k(jax.lax.stop_gradient(sal), cfg.candidates)                # P x K
+    if cand_PxK is None:
+        _, cand = jax.lax.top_k(jax.lax.stop_gradient(sal), cfg.candidates)            # P x K
+    else:
+        cand = jnp.asarray(cand_PxK)
     x = jnp.take_along_axis(desc, cand[..., None], axis=1)                             # P x K x D
     z = params["dustbin"]
     g = None                                                   # None: plain self-attention (an empty pytree to vmap)
@@ -431,12 +447,16 @@ def labels(points_PxNx3, mask_P, rot_Px3x3, trans_Px3, cand_PxK, cfg: MatcherCon
     return (d2 < cfg.eps ** 2) & valid[..., None, None], contact, touch & valid
 
 
-def matcher_loss(params, points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cfg: MatcherConfig):
+def matcher_loss(params, points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cfg: MatcherConfig, cand_BxPxK=None):
     """``(loss, parts)`` on a batch (module docstring): the assignment's cross-entropy (mean over the
     rows and columns with a partner plus ``w_unmatched`` times the mean over those without), plus ``w_saliency`` times the
-    saliency's and ``w_touch`` times the touch score's mean binary cross-entropy."""
-    def one(pts, mask, R, t):
-        out = matcher_apply(params, pts, mask, cfg)
+    saliency's and ``w_touch`` times the touch score's mean binary cross-entropy. ``cand_BxPxK``:
+    given candidates (:func:`matcher_apply`'s ``cand``), else the saliency's."""
+    if cand_BxPxK is None:
+        cand_BxPxK = jnp.zeros(mask_BxP.shape + (0,), jnp.int32)             # the empty form: the saliency's
+
+    def one(pts, mask, R, t, cand):
+        out = matcher_apply(params, pts, mask, cfg, cand if cand.shape[-1] else None)
         pos, contact, touch = labels(pts, mask, R, t, out.cand, cfg)
         m = mask.astype(bool)
         valid = m[:, None] & m[None, :] & ~jnp.eye(m.shape[0], dtype=bool)
@@ -447,7 +467,7 @@ def matcher_loss(params, points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cfg
         tl = jnp.where(valid, _bce(jnp.where(valid, out.touch, 0.0), touch.astype(pts.dtype)), 0.0)
         return sums, sal, (jnp.sum(tl), jnp.sum(valid))
 
-    sums, sal, tch = jax.vmap(one)(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3)
+    sums, sal, tch = jax.vmap(one)(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cand_BxPxK)
     pos_sum, pos_n, neg_sum, neg_n = (jnp.sum(x) for x in sums)
     match = pos_sum / jnp.maximum(pos_n, 1.0) + cfg.w_unmatched * neg_sum / jnp.maximum(neg_n, 1.0)
     sal_l = jnp.sum(sal[0]) / jnp.maximum(jnp.sum(sal[1]), 1.0)

@@ -50,6 +50,10 @@ def main():
     p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
     p.add_argument("--split", default="train")
     p.add_argument("--limit", type=int, default=4, help="the first LIMIT shapes of the split, all their samples")
+    p.add_argument("--true-candidates", action="store_true",
+                   help="candidates: each piece's true contact points (as train_matcher.py --true-candidates)")
+    p.add_argument("--epoch", type=int, default=0,
+                   help="the loader's epoch whose point draw and rotations are scored (0: the one --fixed trains on)")
     p.add_argument("--out", default="")
     args = p.parse_args()
     params, cfg = mm.load_params(args.params)
@@ -57,15 +61,20 @@ def main():
     if args.root:
         data = dataclasses.replace(data, root=args.root)
     ds = open_split(data, args.split, seed=0, limit=args.limit)
-    apply = jax.jit(lambda prm, x, m: mm.matcher_apply(prm, x, m, cfg))
+    @jax.jit
+    def apply(prm, x, m, r, t):
+        cand = mm.contact_candidates(x, m, r, t, cfg.candidates, cfg.eps) if args.true_candidates else None
+        return mm.matcher_apply(prm, x, m, cfg, cand)
+
     rows, seen = [], 0
-    for batch in DatasetBatchSource(ds, 2).iterate(0):
+    source = DatasetBatchSource(ds, 2)
+    for batch in source.iterate(args.epoch * source.steps_per_epoch):
         for b in range(batch["points"].shape[0]):
             if seen >= len(ds):
                 break
             seen += 1
             pts, mask, rot, trans = (jnp.asarray(batch[k][b]) for k in ("points", "mask", "rot", "trans"))
-            out = apply(params, pts, mask)
+            out = apply(params, pts, mask, rot, trans)
             pos = np.asarray(mm.labels(pts, mask, rot, trans, out.cand, cfg)[0])
             row = np.asarray(out.row_log)
             P = int(mask.sum())

@@ -6,7 +6,9 @@ the split as the training loader gives them (points resampled and every piece tu
 random each epoch). Stops after ``--steps`` or ``--minutes``, whichever comes first; the parameters
 (``--out``, a small ``.npz``) and the loss curve (``--curve``, JSON: the mean of every
 ``--log-every`` steps, with wall time) are written every ``--save-every`` steps, so a run cut short
-is still usable.
+is still usable. ``--fixed`` draws the points and poses once and cycles those batches (a probe a
+network can memorise: failing it is an optimisation or capacity fault, not one of generalisation);
+``--true-candidates`` gives the assignment each piece's true contact points as its candidates.
 
     python -u scripts/matching/train_matcher.py --minutes 35 --out runs/matcher/matcher.npz --curve docs/results/matching/matcher_train.json
 
@@ -32,11 +34,15 @@ from jax_assembly.model import matcher as mm
 from jax_assembly.train.data import DatasetBatchSource, ensure_benchmark, open_split
 
 
-def make_step(cfg, opt):
-    """The jitted training step ``(params, opt_state, batch arrays) -> (params, opt_state, loss, parts)``."""
+def make_step(cfg, opt, true_candidates=False):
+    """The jitted training step ``(params, opt_state, batch arrays) -> (params, opt_state, loss, parts)``;
+    ``true_candidates``: the candidates are each piece's true contact points (``matcher.contact_candidates``)."""
     @jax.jit
     def step(params, opt_state, pts, mask, rot, trans):
-        (loss, parts), grads = jax.value_and_grad(mm.matcher_loss, has_aux=True)(params, pts, mask, rot, trans, cfg)
+        cand = None
+        if true_candidates:
+            cand = jax.vmap(lambda *a: mm.contact_candidates(*a, cfg.candidates, cfg.eps))(pts, mask, rot, trans)
+        (loss, parts), grads = jax.value_and_grad(mm.matcher_loss, has_aux=True)(params, pts, mask, rot, trans, cfg, cand)
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss, parts
     return step
@@ -64,6 +70,10 @@ def main():
     p.add_argument("--descriptor", default="fa", choices=["fa", "ppf"], help="point descriptors (MatcherConfig.descriptor)")
     p.add_argument("--w-unmatched", type=float, default=1.0, help="weight of the rows without a partner (their target: the slot)")
     p.add_argument("--train-edges", action="store_true", help="also train the point network's edge convolutions")
+    p.add_argument("--fixed", action="store_true",
+                   help="draw the split's points and poses once (epoch 0) and cycle those batches: a probe that can be memorised")
+    p.add_argument("--true-candidates", action="store_true",
+                   help="candidates: each piece's true contact points (matcher.contact_candidates), not the saliency's top K")
     p.add_argument("--init-encoder", default="", help="a shipped checkpoint (or run) whose encoder starts the point network")
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--save-every", type=int, default=100)
@@ -91,7 +101,7 @@ def main():
         params = mm.init_encoder_from(params, enc_params["gen"]["encoder"])
     opt = optax.chain(optax.clip_by_global_norm(args.clip), optax.adam(args.lr))
     opt_state = opt.init(params)
-    step = make_step(cfg, opt)
+    step = make_step(cfg, opt, args.true_candidates)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     curve, window, t0, compile_s = [], [], time.perf_counter(), None
     doc = {"command": "python scripts/matching/train_matcher.py " + " ".join(sys.argv[1:]),
@@ -105,7 +115,11 @@ def main():
                                         compile_seconds=compile_s, curve=curve))
 
     n = 0
-    for n, batch in enumerate(DatasetBatchSource(ds, args.batch).iterate(0), 1):
+    batches = DatasetBatchSource(ds, args.batch).iterate(0)
+    if args.fixed:
+        import itertools
+        batches = itertools.cycle(list(ds.batches(args.batch, 0, drop_last=True)))
+    for n, batch in enumerate(batches, 1):
         arrays = [jnp.asarray(batch[k]) for k in ("points", "mask", "rot", "trans")]
         ts = time.perf_counter()
         params, opt_state, loss, parts = step(params, opt_state, *arrays)
