@@ -17,6 +17,7 @@ must be the matcher's: ``--k 16 --channels 16 --width 64`` for ``fracture``).
 """
 import argparse
 import dataclasses
+import itertools
 import json
 import os
 import sys
@@ -115,10 +116,10 @@ def main():
                                         compile_seconds=compile_s, curve=curve))
 
     n = 0
-    batches = DatasetBatchSource(ds, args.batch).iterate(0)
     if args.fixed:
-        import itertools
         batches = itertools.cycle(list(ds.batches(args.batch, 0, drop_last=True)))
+    else:
+        batches = DatasetBatchSource(ds, args.batch).iterate(0)
     for n, batch in enumerate(batches, 1):
         arrays = [jnp.asarray(batch[k]) for k in ("points", "mask", "rot", "trans")]
         ts = time.perf_counter()
