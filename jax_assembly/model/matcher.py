@@ -452,11 +452,8 @@ def matcher_loss(params, points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cfg
     rows and columns with a partner plus ``w_unmatched`` times the mean over those without), plus ``w_saliency`` times the
     saliency's and ``w_touch`` times the touch score's mean binary cross-entropy. ``cand_BxPxK``:
     given candidates (:func:`matcher_apply`'s ``cand``), else the saliency's."""
-    if cand_BxPxK is None:
-        cand_BxPxK = jnp.zeros(mask_BxP.shape + (0,), jnp.int32)             # the empty form: the saliency's
-
     def one(pts, mask, R, t, cand):
-        out = matcher_apply(params, pts, mask, cfg, cand if cand.shape[-1] else None)
+        out = matcher_apply(params, pts, mask, cfg, cand)
         pos, contact, touch = labels(pts, mask, R, t, out.cand, cfg)
         m = mask.astype(bool)
         valid = m[:, None] & m[None, :] & ~jnp.eye(m.shape[0], dtype=bool)
@@ -467,7 +464,8 @@ def matcher_loss(params, points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cfg
         tl = jnp.where(valid, _bce(jnp.where(valid, out.touch, 0.0), touch.astype(pts.dtype)), 0.0)
         return sums, sal, (jnp.sum(tl), jnp.sum(valid))
 
-    sums, sal, tch = jax.vmap(one)(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cand_BxPxK)
+    axes = (0, 0, 0, 0, None if cand_BxPxK is None else 0)              # None: the saliency's candidates
+    sums, sal, tch = jax.vmap(one, in_axes=axes)(points_BxPxNx3, mask_BxP, rot_BxPx3x3, trans_BxPx3, cand_BxPxK)
     pos_sum, pos_n, neg_sum, neg_n = (jnp.sum(x) for x in sums)
     match = pos_sum / jnp.maximum(pos_n, 1.0) + cfg.w_unmatched * neg_sum / jnp.maximum(neg_n, 1.0)
     sal_l = jnp.sum(sal[0]) / jnp.maximum(jnp.sum(sal[1]), 1.0)
