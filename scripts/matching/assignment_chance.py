@@ -48,6 +48,8 @@ def main():
     p.add_argument("params", help="a learned matcher's parameters (.npz from train_matcher.py)")
     p.add_argument("--preset", default="fracture")
     p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
+    p.add_argument("--points", type=int, default=0,
+                   help="points sampled per piece (0: the preset's data.num_points)")
     p.add_argument("--split", default="train")
     p.add_argument("--limit", type=int, default=4, help="the first LIMIT shapes of the split, all their samples")
     p.add_argument("--true-candidates", action="store_true",
@@ -60,6 +62,8 @@ def main():
     data = presets.get(args.preset).data
     if args.root:
         data = dataclasses.replace(data, root=args.root)
+    if args.points:
+        data = dataclasses.replace(data, num_points=args.points)
     ds = open_split(data, args.split, seed=0, limit=args.limit)
     @jax.jit
     def apply(prm, x, m, r, t):

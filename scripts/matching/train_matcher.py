@@ -55,6 +55,8 @@ def main():
     p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
     p.add_argument("--split", default="train")
     p.add_argument("--limit", type=int, default=0, help="use only the first LIMIT shapes of the split, all their samples (0: all)")
+    p.add_argument("--points", type=int, default=0,
+                   help="points sampled per piece (0: the preset's data.num_points)")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--steps", type=int, default=100000)
     p.add_argument("--minutes", type=float, default=35.0)
@@ -86,6 +88,8 @@ def main():
     data = presets.get(args.preset).data
     if args.root:
         data = dataclasses.replace(data, root=args.root)
+    if args.points:
+        data = dataclasses.replace(data, num_points=args.points)
     if not os.path.isfile(os.path.join(data.root, f"{data.subset_name}.{args.split}.txt")):
         ensure_benchmark(data)
     ds = open_split(data, args.split, seed=args.seed, limit=args.limit)
