@@ -49,7 +49,7 @@ def main():
     p.add_argument("--preset", default="fracture")
     p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
     p.add_argument("--points", type=int, default=0,
-                   help="points sampled per piece (0: the preset's data.num_points)")
+                   help="points sampled per piece (0: the preset's data.num_points; the matcher's file does not record it, so give the training run's --points)")
     p.add_argument("--split", default="train")
     p.add_argument("--limit", type=int, default=4, help="the first LIMIT shapes of the split, all their samples")
     p.add_argument("--true-candidates", action="store_true",
