@@ -178,3 +178,16 @@ def test_assemble_a_stored_example_without_a_folder(tmp_path, capsys, monkeypatc
         assemble_main(["--example", "mating:99", "--no-picture"])
     with pytest.raises(SystemExit):
         assemble_main([])  # neither a folder nor --example
+
+
+def test_incomplete_benchmark_names_the_missing_split_files(tmp_path):
+    from jax_assembly import presets
+    from jax_assembly.config import override
+    from jax_assembly.train.data import ensure_benchmark
+
+    d = override(presets.get("smoke"), [f"data.root={tmp_path}", "data.generate=False", "data.test_fraction=0.2"]).data
+    for split in ("train", "val"):
+        (tmp_path / f"{d.subset_name}.{split}.txt").write_text("")
+    with pytest.raises(FileNotFoundError, match=rf"missing {d.subset_name}\.test\.txt\)") as e:
+        ensure_benchmark(d, progress=False)
+    assert f"{d.subset_name}.train.txt" not in str(e.value)

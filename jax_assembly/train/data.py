@@ -25,11 +25,12 @@ def ensure_benchmark(dcfg: DataConfig, log: Callable[[str], None] = print, progr
     root = os.path.abspath(dcfg.root)
     splits = ("train", "val", "test") if dcfg.test_fraction > 0 else ("train", "val")
     splits += ("heldout",) if dcfg.heldout_families else ()
-    done = all(os.path.isfile(_split_file(dcfg, s)) for s in splits)
+    missing = [f"{dcfg.subset_name}.{s}.txt" for s in splits if not os.path.isfile(_split_file(dcfg, s))]
+    done = not missing
     if not dcfg.generate:
         if not done and dcfg.layout in ("auto", "breaking_bad"):
             raise FileNotFoundError(
-                f"no {dcfg.subset_name!r} benchmark under {root} (expected {dcfg.subset_name}.train.txt); "
+                f"no complete {dcfg.subset_name!r} benchmark under {root} (missing {', '.join(missing)}); "
                 "generate it with bin/make-data or set data.generate=True")
         return root
     if dcfg.task not in ("mating", "fracture"):
