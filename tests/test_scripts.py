@@ -204,3 +204,33 @@ def test_no_absolute_paths_in_results_meta():
         meta = doc.get("meta", {}) if isinstance(doc, dict) else {}
         for key, value in meta.items():
             assert not (isinstance(value, str) and value.startswith("/")), f"{path.relative_to(ROOT)}: meta.{key}"
+
+
+def test_combine_roots_lists_the_extra_shapes_and_keeps_the_base_splits(tmp_path):
+    def root(name, subset, seed, train, val=(), test=()):
+        r = tmp_path / name
+        for line in train:
+            (r / line).mkdir(parents=True)
+        for split, lines in (("train", train), ("val", val), ("test", test)):
+            if lines or split == "train":
+                (r / f"{subset}.{split}.txt").write_text("".join(x + "\n" for x in lines))
+        (r / f"{subset}.generator.json").write_text(json.dumps({"seed": seed}))
+        return r
+
+    base = root("base", "mating", 0, ["mating/Mug/mug_0000", "mating/Blob/blob_0000"],
+                val=["mating/Mug/mug_0001"], test=["mating/Blob/blob_0002"])
+    extra = root("extra", "mating1", 1, ["mating1/Blob/blob_0000", "mating1/Shell/shell_0000"])
+    out = tmp_path / "mix"
+    script = str(SCRIPTS / "shapes" / "combine_roots.py")
+    r = subprocess.run([sys.executable, script, str(out), str(base), str(extra), "--repeat-categories", "3"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert (out / "mating.train.txt").read_text().split() == (
+        ["mating/Mug/mug_0000"] * 3 + ["mating/Blob/blob_0000", "mating1/Blob/blob_0000", "mating1/Shell/shell_0000"])
+    assert (out / "mating.val.txt").read_text() == "mating/Mug/mug_0001\n"
+    assert (out / "mating.test.txt").read_text() == "mating/Blob/blob_0002\n"
+    assert (out / "mating1" / "Shell" / "shell_0000").is_dir() and (out / "mating" / "Mug").is_dir()
+    same_seed = root("again", "mating2", 0, ["mating2/Blob/blob_0000"])
+    r = subprocess.run([sys.executable, script, str(tmp_path / "bad"), str(base), str(same_seed)],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "seed 0" in r.stderr
