@@ -2,7 +2,7 @@
 """One training root from a benchmark and extra family shapes generated apart: OUT gets a link
 to each subset folder and a ``<subset>.train.txt`` that lists the base benchmark's train shapes,
 its category shapes repeated ``--repeat-categories`` times (to keep their share of the samples),
-then every train shape of each extra root. The base's val and test splits are copied, so
+then every train shape of each extra root. The base's val, test and heldout splits are copied, so
 ``bin/train --set data.root=OUT --set data.generate=False`` validates as on the base.
 
     python scripts/shapes/combine_roots.py OUT BASE [EXTRA ...] [--subset mating] [--repeat-categories 10]
@@ -73,7 +73,7 @@ def main(argv=None):
         os.symlink(target, link)
     with open(os.path.join(args.out, f"{args.subset}.train.txt"), "w") as f:
         f.write("".join(line + "\n" for line in lines))
-    for split in ("val", "test"):
+    for split in ("val", "test", "heldout"):
         src = os.path.join(base, f"{args.subset}.{split}.txt")
         if os.path.isfile(src):
             shutil.copyfile(src, os.path.join(args.out, f"{args.subset}.{split}.txt"))
