@@ -8,6 +8,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import chex
 import numpy as np
 import optax
 import pytest
@@ -194,6 +195,34 @@ def test_ppf_matcher_invariant_to_independent_poses_of_the_pieces():
     assert "encoder" not in params                     # no frame-averaged point network to carry
     with pytest.raises(ValueError, match="no point network"):
         mm.init_encoder_from(params, _params()["encoder"])
+
+
+def test_fa_ppf_matcher_is_invariant_and_uses_both_feature_sets():
+    """``descriptor="fa+ppf"``: the point network and the point-pair features side by side. The
+    matcher stays invariant to independent poses of the pieces, a shipped-width encoder starts its
+    point network, and each feature set moves the descriptors (zeroing its rows of the linear map
+    changes them)."""
+    cfg = dataclasses.replace(CFG_GEO, descriptor="fa+ppf")
+    params = _params(cfg=cfg)
+    params = dict(params, saliency={"w": params["saliency"]["w"] * 100.0, "b": params["saliency"]["b"]})
+    assert params["proj"]["w"].shape[0] == 2 * cfg.width + 3
+    pts, mask = _surface_pieces(3, seed=8), jnp.ones(3, bool)
+    out = _apply(cfg)(params, pts, mask)
+    assert _saliency_gap(out, mask) > 20 * ATOL
+    rng = np.random.default_rng(10)
+    Q = jnp.asarray(Rotation.random(3, random_state=rng).as_matrix(), jnp.float32)
+    out2 = _apply(cfg)(params, jnp.einsum("pij,pnj->pni", Q, pts) + jnp.asarray(rng.normal(size=(3, 1, 3)), jnp.float32), mask)
+    np.testing.assert_array_equal(out2.cand, out.cand)
+    np.testing.assert_allclose(out2.row_log, out.row_log, atol=10 * ATOL)
+    np.testing.assert_allclose(out2.touch, out.touch, atol=10 * ATOL)
+    started = mm.init_encoder_from(params, _params()["encoder"])
+    chex.assert_trees_all_equal(started["encoder"], _params()["encoder"])
+    desc = lambda prm: mm.point_descriptors(prm, pts[0], cfg)[0]
+    d0 = desc(params)
+    for rows in (slice(0, cfg.width), slice(cfg.width, None)):
+        w = params["proj"]["w"].at[rows].set(0.0)
+        d1 = desc(dict(params, proj={"w": w, "b": params["proj"]["b"]}))
+        assert float(jnp.max(jnp.abs(d1 - d0))) > 1e-2
 
 
 def test_geometric_attention_against_numpy():

@@ -234,3 +234,13 @@ def test_combine_roots_lists_the_extra_shapes_and_keeps_the_base_splits(tmp_path
     r = subprocess.run([sys.executable, script, str(tmp_path / "bad"), str(base), str(same_seed)],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2 and "seed 0" in r.stderr
+
+
+def test_geometry_contact_names_a_bad_eval_split(tmp_path):
+    script = str(SCRIPTS / "shapes" / "geometry_contact.py")
+    r = subprocess.run([sys.executable, script, "--root", str(tmp_path), "--out", str(tmp_path / "r.json"),
+                        "--eval", f"{tmp_path}:mating:testfam"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "mating.testfam.txt" in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, script, "--root", str(tmp_path), "--out", str(tmp_path / "r.json"),
+                        "--eval", "just-a-root"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "ROOT:SUBSET:SPLIT" in r.stderr, r.stderr

@@ -12,7 +12,8 @@ both a :class:`~.matching.Matches` that :func:`~.matching.assemble_batch` consum
    branches, which makes them invariant to a rotation and a translation of the piece's input (a
    rotation permutes the branches). A linear map and a layer norm give ``D`` channels; a linear
    head on them gives a per-point saliency (logit of "lies on a fracture surface that meets
-   another piece").
+   another piece"). ``descriptor="ppf"`` uses :func:`local_geometry`'s point-pair features in
+   place of the point network, ``"fa+ppf"`` both side by side.
 2. **Candidates**: the ``K`` points of highest saliency per piece (``lax.top_k``). A
    discontinuity: a point whose saliency crosses the K-th largest enters or leaves the set (ties
    go to the lower index). No gradient flows through the choice.
@@ -73,9 +74,9 @@ class MatcherConfig:
     edge convolutions (off: they stay as initialised, e.g. from a shipped encoder, the backward
     pass skips them, and only the point block and what follows it learn); ``distance_bins``,
     ``distance_max``: the geometric self-attention's Gaussian bins on ``[0, distance_max]`` (0: plain
-    self-attention); ``descriptor``: ``"fa"`` (the frame-averaged point network) or ``"ppf"``
+    self-attention); ``descriptor``: ``"fa"`` (the frame-averaged point network), ``"ppf"``
     (:func:`local_geometry`'s locally invariant point-pair features through a shared MLP, max-pooled
-    over the ``k`` neighbours); ``eps``: radius of a true match; ``min_touch``: true matches
+    over the ``k`` neighbours) or ``"fa+ppf"`` (both, concatenated); ``eps``: radius of a true match; ``min_touch``: true matches
     (both directions) that make two pieces neighbours; loss weights ``w_*`` (``w_unmatched``: of the rows and columns
     without a partner, whose target is the slot)."""
     k: int = 16
@@ -127,7 +128,7 @@ def matcher_init(key, cfg: MatcherConfig):
     c, w, d = cfg.channels, cfg.width, cfg.dim
     ks = jax.random.split(key, 8 + 2 * cfg.layers)
     params = {
-        "proj": _dense_init(ks[3], w + (3 if cfg.descriptor == "ppf" else 0), d), "proj_ln": _layer_norm_init(d),
+        "proj": _dense_init(ks[3], {"fa": w, "ppf": w + 3, "fa+ppf": 2 * w + 3}.get(cfg.descriptor, w), d), "proj_ln": _layer_norm_init(d),
         "saliency": _dense_init(ks[4], d, 1),
         "final": _dense_init(ks[5], d, d),
         "touch_in": _dense_init(ks[6], d, d),
@@ -136,14 +137,14 @@ def matcher_init(key, cfg: MatcherConfig):
         "self": [_attn_init(ks[8 + 2 * i], d, cfg.distance_bins) for i in range(cfg.layers)],
         "cross": [_attn_init(ks[9 + 2 * i], d) for i in range(cfg.layers)],
     }
-    if cfg.descriptor == "fa":
+    if cfg.descriptor not in ("fa", "ppf", "fa+ppf"):
+        raise ValueError(f"descriptor must be 'fa', 'ppf' or 'fa+ppf', got {cfg.descriptor!r}")
+    if cfg.descriptor in ("fa", "fa+ppf"):
         params["encoder"] = {"edge1": _fa_edge_init(ks[0], 3, c), "edge2": _fa_edge_init(ks[1], c, c),
                              "point": _scalar_block_init(ks[2], 3 + 2 * c, w)}
-    elif cfg.descriptor == "ppf":
-        kp = jax.random.split(ks[2], 2)
+    if cfg.descriptor in ("ppf", "fa+ppf"):
+        kp = jax.random.split(ks[2] if cfg.descriptor == "ppf" else jax.random.fold_in(ks[2], 1), 2)
         params["ppf"] = {"l1": _dense_init(kp[0], 4, w), "ln": _layer_norm_init(w), "l2": _dense_init(kp[1], w, w)}
-    else:
-        raise ValueError(f"descriptor must be 'fa' or 'ppf', got {cfg.descriptor!r}")
     # the message MLPs start near zero: every attention block starts near the identity
     for blk in params["self"] + params["cross"]:
         blk["m2"]["w"] = blk["m2"]["w"] * 0.1
@@ -239,25 +240,18 @@ def local_geometry(pts_Nx3, k: int):
     return jax.lax.stop_gradient(ppf), jax.lax.stop_gradient(shape)
 
 
-def _ppf_descriptors(params, pts_Nx3, cfg: MatcherConfig):
+def _ppf_features(params, pts_Nx3, cfg: MatcherConfig):
+    """``[N, W + 3]``: the point-pair MLP max-pooled over the neighbours, and the eigenvalue shares."""
     ppf, shape = local_geometry(pts_Nx3, cfg.k)
     p = params["ppf"]
     scaled = ppf * jnp.asarray([1.0 / EPS, 1.0, 1.0, 1.0], ppf.dtype)      # distances in units of the match radius
     h = jax.nn.leaky_relu(_layer_norm(_dense(scaled, p["l1"]["w"]) + p["l1"]["b"], p["ln"]), 0.2)
     h = jnp.max(_dense(h, p["l2"]["w"]) + p["l2"]["b"], 1)                                  # N x W
-    h = jnp.concatenate([h, shape], -1)
-    desc = _layer_norm(_dense(h, params["proj"]["w"]) + params["proj"]["b"], params["proj_ln"])
-    sal = _dense(desc, params["saliency"]["w"])[:, 0] + params["saliency"]["b"][0]
-    return desc, sal
+    return jnp.concatenate([h, shape], -1)
 
 
-def point_descriptors(params, pts_Nx3, cfg: MatcherConfig):
-    """Pose-invariant per-point descriptors of one piece: ``(desc [N, D], saliency [N])`` (module
-    docstring, stage 1). Invariant to any rotation and translation of ``pts`` (up to float32
-    rounding and, for ``descriptor="fa"``, the PCA frame's conditioning: a piece whose second
-    moments are nearly equal has an ill-defined frame)."""
-    if cfg.descriptor == "ppf":
-        return _ppf_descriptors(params, pts_Nx3, cfg)
+def _fa_features(params, pts_Nx3, cfg: MatcherConfig):
+    """``[N, W]``: the frame-averaged point network (module docstring, stage 1)."""
     x = pts_Nx3 - jnp.mean(pts_Nx3, 0)
     E, lam = geometry.pca_frame(x)
     frames = E[None] * jnp.asarray(geometry.SIGN_FLIPS, E.dtype)[:, None, :]          # 4 x 3 x 3
@@ -274,7 +268,23 @@ def point_descriptors(params, pts_Nx3, cfg: MatcherConfig):
         p = enc["point"]
         return jax.nn.leaky_relu(_layer_norm(_dense(jnp.concatenate([X_Nx3, h1, h2], -1), p["w"]), p), 0.2)
 
-    h = jnp.mean(jax.vmap(branch)(X), 0)                                              # N x W
+    return jnp.mean(jax.vmap(branch)(X), 0)                                           # N x W
+
+
+def point_descriptors(params, pts_Nx3, cfg: MatcherConfig):
+    """Pose-invariant per-point descriptors of one piece: ``(desc [N, D], saliency [N])`` (module
+    docstring, stage 1): from the frame-averaged point network (``descriptor="fa"``), from the
+    point-pair features (``"ppf"``) or from both side by side (``"fa+ppf"``: their features
+    concatenated before the linear map, so the point network can be started from a shipped
+    encoder and the local geometry comes on top). Invariant to any rotation and translation of
+    ``pts`` (up to float32 rounding and, with the point network, the PCA frame's conditioning: a
+    piece whose second moments are nearly equal has an ill-defined frame)."""
+    feats = []
+    if cfg.descriptor in ("fa", "fa+ppf"):
+        feats.append(_fa_features(params, pts_Nx3, cfg))
+    if cfg.descriptor in ("ppf", "fa+ppf"):
+        feats.append(_ppf_features(params, pts_Nx3, cfg))
+    h = jnp.concatenate(feats, -1)
     desc = _layer_norm(_dense(h, params["proj"]["w"]) + params["proj"]["b"], params["proj_ln"])
     sal = _dense(desc, params["saliency"]["w"])[:, 0] + params["saliency"]["b"][0]
     return desc, sal

@@ -70,7 +70,7 @@ def main():
     p.add_argument("--candidates", type=int, default=64)
     p.add_argument("--distance-bins", type=int, default=0, help="geometric self-attention: Gaussian bins of the candidates' distances (0: off)")
     p.add_argument("--distance-max", type=float, default=1.0, help="largest bin centre of --distance-bins")
-    p.add_argument("--descriptor", default="fa", choices=["fa", "ppf"], help="point descriptors (MatcherConfig.descriptor)")
+    p.add_argument("--descriptor", default="fa", choices=["fa", "ppf", "fa+ppf"], help="point descriptors (MatcherConfig.descriptor)")
     p.add_argument("--w-unmatched", type=float, default=1.0, help="weight of the rows without a partner (their target: the slot)")
     p.add_argument("--train-edges", action="store_true", help="also train the point network's edge convolutions")
     p.add_argument("--fixed", action="store_true",
@@ -98,8 +98,8 @@ def main():
                            distance_bins=args.distance_bins, distance_max=args.distance_max,
                            descriptor=args.descriptor, w_unmatched=args.w_unmatched)
     params = mm.matcher_init(jax.random.PRNGKey(args.seed), cfg)
-    if args.init_encoder and args.descriptor != "fa":
-        p.error("--init-encoder starts the frame-averaged point network; --descriptor ppf has none")
+    if args.init_encoder and args.descriptor == "ppf":
+        p.error("--init-encoder starts the frame-averaged point network; --descriptor ppf has none (fa+ppf has one)")
     if args.init_encoder:
         import jax_assembly as ja
         enc_params, _ = ja.load_checkpoint(args.init_encoder)
