@@ -12,7 +12,7 @@ part, the share of the true contact points among its top ``--fraction`` of point
 ("contact found", the top set's recall), with the precision of that top set and the contact share
 (a random choice's precision), one row per split named in ``--eval`` (``ROOT:SUBSET:SPLIT[:DRAWS]``).
 
-    python -u scripts/shapes/geometry_contact.py --root data/mix4 --descriptor ppf --minutes 20 \\
+    python -u scripts/shapes/geometry_contact.py --root data/families --descriptor ppf --minutes 30 \\
         --eval data/families:mating:testcat data/families:mating:testfam data/families:mating:heldout data/external:external:test:8 \\
         --out runs/geocontact_ppf/result.json
 """
