@@ -177,19 +177,28 @@ def test_local_geometry_by_hand_and_invariant():
     np.testing.assert_allclose(b2, b, atol=1e-4)
 
 
-def test_ppf_matcher_invariant_to_independent_poses_of_the_pieces():
-    cfg = dataclasses.replace(CFG_GEO, descriptor="ppf")
+def _check_invariant_to_piece_poses(cfg, seed):
+    """Random matcher parameters of ``cfg`` (a sharpened saliency head) on three surface pieces:
+    the saliency separates the points, and independent random poses of the pieces leave the
+    candidates, the match log-probabilities and the touch logits as they were. Returns the
+    parameters and the pieces."""
     params = _params(cfg=cfg)
     params = dict(params, saliency={"w": params["saliency"]["w"] * 100.0, "b": params["saliency"]["b"]})
     pts, mask = _surface_pieces(3, seed=8), jnp.ones(3, bool)
     out = _apply(cfg)(params, pts, mask)
     assert _saliency_gap(out, mask) > 20 * ATOL
-    rng = np.random.default_rng(9)
+    rng = np.random.default_rng(seed)
     Q = jnp.asarray(Rotation.random(3, random_state=rng).as_matrix(), jnp.float32)
     out2 = _apply(cfg)(params, jnp.einsum("pij,pnj->pni", Q, pts) + jnp.asarray(rng.normal(size=(3, 1, 3)), jnp.float32), mask)
     np.testing.assert_array_equal(out2.cand, out.cand)
     np.testing.assert_allclose(out2.row_log, out.row_log, atol=10 * ATOL)
     np.testing.assert_allclose(out2.touch, out.touch, atol=10 * ATOL)
+    return params, pts
+
+
+def test_ppf_matcher_invariant_to_independent_poses_of_the_pieces():
+    cfg = dataclasses.replace(CFG_GEO, descriptor="ppf")
+    params, _ = _check_invariant_to_piece_poses(cfg, seed=9)
     with pytest.raises(ValueError, match="descriptor"):
         mm.matcher_init(jax.random.PRNGKey(0), dataclasses.replace(CFG, descriptor="fpfh"))
     assert "encoder" not in params                     # no frame-averaged point network to carry
@@ -203,18 +212,8 @@ def test_fa_ppf_matcher_is_invariant_and_uses_both_feature_sets():
     point network, and each feature set moves the descriptors (zeroing its rows of the linear map
     changes them)."""
     cfg = dataclasses.replace(CFG_GEO, descriptor="fa+ppf")
-    params = _params(cfg=cfg)
-    params = dict(params, saliency={"w": params["saliency"]["w"] * 100.0, "b": params["saliency"]["b"]})
+    params, pts = _check_invariant_to_piece_poses(cfg, seed=10)
     assert params["proj"]["w"].shape[0] == 2 * cfg.width + 3
-    pts, mask = _surface_pieces(3, seed=8), jnp.ones(3, bool)
-    out = _apply(cfg)(params, pts, mask)
-    assert _saliency_gap(out, mask) > 20 * ATOL
-    rng = np.random.default_rng(10)
-    Q = jnp.asarray(Rotation.random(3, random_state=rng).as_matrix(), jnp.float32)
-    out2 = _apply(cfg)(params, jnp.einsum("pij,pnj->pni", Q, pts) + jnp.asarray(rng.normal(size=(3, 1, 3)), jnp.float32), mask)
-    np.testing.assert_array_equal(out2.cand, out.cand)
-    np.testing.assert_allclose(out2.row_log, out.row_log, atol=10 * ATOL)
-    np.testing.assert_allclose(out2.touch, out.touch, atol=10 * ATOL)
     started = mm.init_encoder_from(params, _params()["encoder"])
     chex.assert_trees_all_equal(started["encoder"], _params()["encoder"])
     desc = lambda prm: mm.point_descriptors(prm, pts[0], cfg)[0]
