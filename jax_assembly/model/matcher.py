@@ -61,7 +61,7 @@ from .. import geometry, graph
 from .encoder import _dense, _dense_init, _fa_edge_apply, _fa_edge_init, _layer_norm, _layer_norm_init, _scalar_block_init
 from ..solve.matches import EPS, Matches, true_matches
 
-__all__ = ["MatcherConfig", "MatcherOutput", "matcher_init", "contact_candidates", "point_descriptors", "local_geometry", "distance_embedding", "dual_softmax", "matcher_apply",
+__all__ = ["MatcherConfig", "MatcherOutput", "DESCRIPTORS", "matcher_init", "contact_candidates", "point_descriptors", "local_geometry", "distance_embedding", "dual_softmax", "matcher_apply",
            "to_matches", "match_batch", "matcher_loss", "save_params", "load_params", "init_encoder_from"]
 
 
@@ -123,12 +123,23 @@ def _attn_init(key, d, bins=0):
     return p
 
 
+DESCRIPTORS = ("fa", "ppf", "fa+ppf")
+
+
+def _descriptor_parts(cfg: MatcherConfig):
+    """``(uses the point network, uses the point-pair features)`` of ``cfg.descriptor``."""
+    if cfg.descriptor not in DESCRIPTORS:
+        raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {cfg.descriptor!r}")
+    return cfg.descriptor in ("fa", "fa+ppf"), cfg.descriptor in ("ppf", "fa+ppf")
+
+
 def matcher_init(key, cfg: MatcherConfig):
     """Fresh parameters (the point network's as :func:`~.encoder.fa_encoder_init` makes them)."""
     c, w, d = cfg.channels, cfg.width, cfg.dim
+    uses_fa, uses_ppf = _descriptor_parts(cfg)
     ks = jax.random.split(key, 8 + 2 * cfg.layers)
     params = {
-        "proj": _dense_init(ks[3], {"fa": w, "ppf": w + 3, "fa+ppf": 2 * w + 3}.get(cfg.descriptor, w), d), "proj_ln": _layer_norm_init(d),
+        "proj": _dense_init(ks[3], uses_fa * w + uses_ppf * (w + 3), d), "proj_ln": _layer_norm_init(d),
         "saliency": _dense_init(ks[4], d, 1),
         "final": _dense_init(ks[5], d, d),
         "touch_in": _dense_init(ks[6], d, d),
@@ -137,13 +148,11 @@ def matcher_init(key, cfg: MatcherConfig):
         "self": [_attn_init(ks[8 + 2 * i], d, cfg.distance_bins) for i in range(cfg.layers)],
         "cross": [_attn_init(ks[9 + 2 * i], d) for i in range(cfg.layers)],
     }
-    if cfg.descriptor not in ("fa", "ppf", "fa+ppf"):
-        raise ValueError(f"descriptor must be 'fa', 'ppf' or 'fa+ppf', got {cfg.descriptor!r}")
-    if cfg.descriptor in ("fa", "fa+ppf"):
+    if uses_fa:
         params["encoder"] = {"edge1": _fa_edge_init(ks[0], 3, c), "edge2": _fa_edge_init(ks[1], c, c),
                              "point": _scalar_block_init(ks[2], 3 + 2 * c, w)}
-    if cfg.descriptor in ("ppf", "fa+ppf"):
-        kp = jax.random.split(ks[2] if cfg.descriptor == "ppf" else jax.random.fold_in(ks[2], 1), 2)
+    if uses_ppf:
+        kp = jax.random.split(jax.random.fold_in(ks[2], 1) if uses_fa else ks[2], 2)
         params["ppf"] = {"l1": _dense_init(kp[0], 4, w), "ln": _layer_norm_init(w), "l2": _dense_init(kp[1], w, w)}
     # the message MLPs start near zero: every attention block starts near the identity
     for blk in params["self"] + params["cross"]:
@@ -279,10 +288,11 @@ def point_descriptors(params, pts_Nx3, cfg: MatcherConfig):
     encoder and the local geometry comes on top). Invariant to any rotation and translation of
     ``pts`` (up to float32 rounding and, with the point network, the PCA frame's conditioning: a
     piece whose second moments are nearly equal has an ill-defined frame)."""
+    uses_fa, uses_ppf = _descriptor_parts(cfg)
     feats = []
-    if cfg.descriptor in ("fa", "fa+ppf"):
+    if uses_fa:
         feats.append(_fa_features(params, pts_Nx3, cfg))
-    if cfg.descriptor in ("ppf", "fa+ppf"):
+    if uses_ppf:
         feats.append(_ppf_features(params, pts_Nx3, cfg))
     h = jnp.concatenate(feats, -1)
     desc = _layer_norm(_dense(h, params["proj"]["w"]) + params["proj"]["b"], params["proj_ln"])

@@ -70,7 +70,7 @@ def main():
     p.add_argument("--candidates", type=int, default=64)
     p.add_argument("--distance-bins", type=int, default=0, help="geometric self-attention: Gaussian bins of the candidates' distances (0: off)")
     p.add_argument("--distance-max", type=float, default=1.0, help="largest bin centre of --distance-bins")
-    p.add_argument("--descriptor", default="fa", choices=["fa", "ppf", "fa+ppf"], help="point descriptors (MatcherConfig.descriptor)")
+    p.add_argument("--descriptor", default="fa", choices=mm.DESCRIPTORS, help="point descriptors (MatcherConfig.descriptor)")
     p.add_argument("--w-unmatched", type=float, default=1.0, help="weight of the rows without a partner (their target: the slot)")
     p.add_argument("--train-edges", action="store_true", help="also train the point network's edge convolutions")
     p.add_argument("--fixed", action="store_true",

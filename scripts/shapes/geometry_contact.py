@@ -77,7 +77,7 @@ def main():
     p.add_argument("--subset", default="mating")
     p.add_argument("--split", default="train")
     p.add_argument("--points", type=int, default=512, help="points per part (512: the shipped mating models' own)")
-    p.add_argument("--descriptor", default="ppf", choices=["fa", "ppf", "fa+ppf"])
+    p.add_argument("--descriptor", default="ppf", choices=mm.DESCRIPTORS)
     p.add_argument("--init-encoder", default="", help="a shipped checkpoint (or run) whose encoder starts the point network")
     p.add_argument("--train-edges", action="store_true", help="also train the point network's edge convolutions")
     p.add_argument("--k", type=int, default=16)
