@@ -244,3 +244,29 @@ def test_geometry_contact_names_a_bad_eval_split(tmp_path):
     r = subprocess.run([sys.executable, script, "--root", str(tmp_path), "--out", str(tmp_path / "r.json"),
                         "--eval", "just-a-root"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2 and "ROOT:SUBSET:SPLIT" in r.stderr, r.stderr
+    (tmp_path / "mating.test.txt").write_text("")            # a split that lists nothing: refused before training
+    r = subprocess.run([sys.executable, script, "--root", str(tmp_path), "--out", str(tmp_path / "r.json"),
+                        "--eval", f"{tmp_path}:mating:test"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "lists no samples" in r.stderr, r.stderr
+
+
+def test_geometry_contact_trains_and_scores_a_tiny_root(tmp_path):
+    """Three steps on 4 generated cuts, then the scoring of 2 draws of them: one row with every
+    part of every draw and shares that are fractions."""
+    root = tmp_path / "tiny"
+    subprocess.run([sys.executable, str(ROOT / "bin" / "make-data"), "--task", "mating", "--out", str(root),
+                    "--num-shapes", "2", "--cuts-per-shape", "2", "--val-fraction", "0", "--test-fraction", "0",
+                    "--workers", "1", "--no-progress"], check=True, capture_output=True, cwd=ROOT)
+    out = tmp_path / "r.json"
+    r = subprocess.run([sys.executable, str(SCRIPTS / "shapes" / "geometry_contact.py"), "--root", str(root),
+                        "--points", "64", "--steps", "3", "--batch", "2", "--log-every", "1",
+                        "--eval", f"{root}:mating:train:2", "--out", str(out)],
+                       capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    assert doc["steps"] == 3 and doc["train_samples"] == 4 and len(doc["curve"]) == 3
+    assert all(0.0 < c["loss"] < 10.0 for c in doc["curve"])
+    (row,) = doc["rows"].values()
+    assert row["parts"] == 2 * 4 * 2                          # 2 draws x 4 samples x 2 parts
+    for key in ("contact_found", "top_precision", "contact_share"):
+        assert 0.0 <= row[key] <= 1.0, (key, row)

@@ -32,6 +32,7 @@ from common import write_json  # noqa: E402  (scripts/common.py)
 from jax_assembly import geometry as g  # noqa: E402
 from jax_assembly import losses  # noqa: E402
 from jax_assembly.data import open_dataset  # noqa: E402
+from jax_assembly.data.errors import LayoutError  # noqa: E402
 from jax_assembly.model import matcher as mm  # noqa: E402
 from jax_assembly.train.data import DatasetBatchSource  # noqa: E402
 
@@ -54,9 +55,9 @@ def _loss(params, pts, mask, labels, cfg):
     return jnp.sum(bce * m) / jnp.maximum(jnp.sum(m) * pts.shape[2], 1.0)
 
 
-def score(params, cfg, ds, fraction, radius, chunk=16):
-    """``(found, precision, share)`` per valid part of ``ds`` (one draw, epoch 0)."""
-    logits_fn = jax.jit(lambda prm, p: _logits(prm, p, cfg))
+def score(logits_fn, params, ds, fraction, radius, chunk=16):
+    """``(found, precision, share)`` per valid part of ``ds`` (one draw, epoch 0); ``logits_fn``:
+    the jitted ``(params, pts_BxPxNx3) -> logits_BxPxN``, shared by every split and draw."""
     found, prec, share = [], [], []
     for i in range(0, len(ds), chunk):
         batch = ds.batch(np.arange(i, min(i + chunk, len(ds))), epoch=0)
@@ -104,6 +105,10 @@ def main():
             p.error(f"--eval {spec!r}: expected ROOT:SUBSET:SPLIT or ROOT:SUBSET:SPLIT:DRAWS")
         if not os.path.isfile(os.path.join(parts[0], f"{parts[1]}.{parts[2]}.txt")):
             p.error(f"--eval {spec!r}: no file {parts[1]}.{parts[2]}.txt under {parts[0]}")
+        try:                                                # fail before training, not after it
+            open_dataset(parts[0], subset=parts[1], split=parts[2], num_points=args.points)
+        except LayoutError as e:
+            p.error(f"--eval {spec!r}: {e}")
         evals.append((parts[0], parts[1], parts[2], int(parts[3]) if len(parts) == 4 else 1))
 
     channels, width, enc_params = args.channels, args.width, None
@@ -157,11 +162,12 @@ def main():
             break
     doc.update(steps=n, minutes=round((time.perf_counter() - t0) / 60, 2),
                median_step_seconds=round(float(np.median(times)), 4) if times else None, curve=curve, rows={})
+    logits_fn = jax.jit(lambda prm, pts: _logits(prm, pts, cfg))
     for root, subset, split, draws in evals:
         res = []
         for r in range(draws):
             eds = open_dataset(root, subset=subset, split=split, num_points=args.points, seed=r, rotation="so3")
-            res.append(score(params, cfg, eds, args.fraction, args.radius))
+            res.append(score(logits_fn, params, eds, args.fraction, args.radius))
         found, prec, share = (np.concatenate(a) for a in zip(*res))
         name = f"{os.path.basename(os.path.normpath(root))}:{subset}:{split} ({draws} draws)"
         doc["rows"][name] = dict(parts=int(len(found)), contact_found=float(found.mean()),
