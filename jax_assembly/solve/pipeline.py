@@ -50,9 +50,10 @@ from .._jit import jit
 from .icp import refine_poses
 from .matches import Matches, contact_points, valid_pairs
 from .pairwise import TOL, pair_hypotheses
+from .register import FINE, contact_hypotheses
 from .synchronize import CYCLE_TOL, MIN_SCORE, global_solve
 
-__all__ = ["assemble", "assemble_batch"]
+__all__ = ["assemble", "assemble_batch", "assemble_contacts"]
 
 
 def assemble(points_PxNx3, mask_P, matches: Matches, key, hypotheses: int = 128, tol: float = TOL,
@@ -94,3 +95,22 @@ def assemble_batch(points_BxPxNx3, mask_BxP, matches: Matches, key, hypotheses: 
               final_fraction=final_fraction)
     keys = jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(mask_BxP.shape[0]))
     return jax.vmap(lambda p, m, mt, k: assemble(p, m, mt, k, **kw))(points_BxPxNx3, mask_BxP, matches, keys)
+
+
+def assemble_contacts(points_PxNx3, mask_P, contact_PxN, key, candidates: int = 64, anchors: int = 16, turns: int = 8,
+                      iters: int = 8, radius: float = 0.15, tol: float = TOL, keep: int = 4, overlap: float = 2.0,
+                      finish: int = 3, fine: float = FINE, min_score: float = MIN_SCORE, solve_iters: int = 8,
+                      cycle_tol: float = CYCLE_TOL, cycles: bool = True, exclusive: float = 0.0,
+                      exclusive_radius: float = 0.03):
+    """The pipeline without point matches, for one sample: the pieces' contact weights ``contact
+    [P, N]`` (in [0, 1]) -> :func:`~.register.contact_hypotheses` (every pair registered on its
+    contact points from seeded starts) -> :func:`~.synchronize.global_solve` (``exclusive > 0``: its
+    tree avoids laying two pieces on one wall, from the same contact weights). Returns
+    ``(Assembly, Hypotheses)``; jit it with the options static and ``jax.vmap`` it over samples."""
+    hyps = contact_hypotheses(points_PxNx3, mask_P, contact_PxN, key, candidates=candidates, anchors=anchors,
+                              turns=turns, iters=iters, radius=radius, tol=tol, keep=keep, overlap=overlap,
+                              finish=finish, fine=fine)
+    sol = global_solve(points_PxNx3, mask_P, hyps, min_score=min_score, iters=solve_iters, cycle_tol=cycle_tol,
+                       cycles=cycles, contact_PxN=contact_PxN, exclusive=exclusive,
+                       exclusive_radius=exclusive_radius)
+    return sol, hyps

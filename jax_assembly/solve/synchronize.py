@@ -121,6 +121,58 @@ def _spanning_tree(anchor, edge_PxP, W_PxP, cR, ct, best_c):
     return jax.lax.fori_loop(0, P - 1, grow, state)
 
 
+def _exclusive_tree(anchor, edge_PxP, cs_PxPxT, ok_c, cR, ct, points_PxNx3, on_PxN, exclusive, radius, top):
+    """Prim's tree from the anchor, each step choosing among the ``top`` best (pair, hypothesis)
+    candidates by score times ``max(0, 1 - exclusive * conflict)``: ``conflict`` is the share of
+    the new piece's probe points that land within ``radius`` of a *taken* point of a placed piece
+    (an outer point, ``on`` false, or a contact point that another placed piece already covers).
+    A wall is met by one piece only: a piece laid on a wall that a placed neighbour covers, or
+    into a placed piece's outer surface, counts as little as it collides. Returns the tree's
+    poses, parents and reached pieces."""
+    P, N, _ = points_PxNx3.shape
+    T = cs_PxPxT.shape[-1]
+    eye = jnp.eye(3, dtype=cR.dtype)
+    probe = _probe_idx(N)
+    reached0 = jnp.arange(P) == anchor
+    taken0 = reached0[:, None] & ~on_PxN
+    score = jnp.where(edge_PxP[..., None] & ok_c, cs_PxPxT, -jnp.inf)
+    r2 = radius * radius
+    top = min(top, P * P * T)
+
+    def grow(_, state):
+        R, t, parent, reached, taken = state
+        cand = jnp.where((~reached[:, None] & reached[None, :])[..., None], score, -jnp.inf).reshape(-1)
+        vals, flat = jax.lax.top_k(cand, top)
+        i, j, c = flat // (P * T), (flat // T) % P, flat % T
+        Ri, ti = g.compose_poses(R[j], t[j], cR[i, j, c], ct[i, j, c])                     # top x ...: G_i = G_j M_ij
+        world = g.apply_pose(R, t, points_PxNx3).reshape(P * N, 3)
+        live = (reached[:, None] & taken).reshape(-1)
+        x = jnp.einsum("kab,kmb->kma", Ri, points_PxNx3[i][:, probe]) + ti[:, None]        # top x M x 3
+        d2 = jax.vmap(g.pairwise_sq_dists, (0, None))(x, world)                             # top x M x PN
+        conflict = jnp.mean(jnp.any((d2 < r2) & live[None, None], -1), -1)
+        adj = jnp.where(jnp.isfinite(vals), vals * jnp.maximum(0.0, 1.0 - exclusive * conflict), -jnp.inf)
+        b = jnp.argmax(adj)
+        ok = jnp.isfinite(adj[b])
+        k, Rk, tk = i[b], Ri[b], ti[b]
+        one = ok & (jnp.arange(P) == k)
+        xk = g.apply_pose(Rk, tk, points_PxNx3[k])                                          # N x 3
+        dk = g.pairwise_sq_dists(world, xk)                                                  # PN x N
+        covered = (jnp.min(dk, 1) < r2).reshape(P, N) & reached[:, None] & on_PxN            # placed walls k covers
+        mine = ~on_PxN[k] | (jnp.min(jnp.where(reached.repeat(N)[:, None], dk, jnp.inf), 0) < r2)
+        taken = jnp.where(ok, taken | covered | (one[:, None] & mine[None]), taken)
+        return (jnp.where(one[:, None, None], Rk, R), jnp.where(one[:, None], tk, t),
+                jnp.where(one, j[b], parent), reached | one, taken)
+
+    state = (jnp.broadcast_to(eye, (P, 3, 3)), jnp.zeros((P, 3), cR.dtype), jnp.full((P,), -1), reached0, taken0)
+    R, t, parent, reached, _ = jax.lax.fori_loop(0, P - 1, grow, state)
+    return R, t, parent, reached
+
+
+def _probe_idx(N, M=32):
+    stride = max(1, N // M)
+    return jnp.arange(0, stride * min(M, N), stride)
+
+
 def _rotation_lsq(W_PxP, A_PxPx3x3, R0_Px3x3, fixed_P, ridge):
     """Chordal rotation averaging: the ``R`` minimising ``sum_{i<j} W_ij |R_j A_ij - R_i|_F^2 + ridge
     sum_i |R_i - R0_i|_F^2`` with the ``fixed`` pieces held at ``R0`` (a linear solve in the entries,
@@ -158,7 +210,8 @@ def _translation_lsq(W_PxP, c_PxPx3, t0_Px3, fixed_P, ridge):
 
 def global_solve(points_PxNx3, mask_P, hyps: Hypotheses, min_score: float = MIN_SCORE, iters: int = 8,
                  cycle_tol: float = CYCLE_TOL, sigma_start: float = SIGMA_START, ridge: float = 1e-4,
-                 cycles: bool = True) -> Assembly:
+                 cycles: bool = True, contact_PxN=None, exclusive: float = 0.0, exclusive_radius: float = 0.03,
+                 exclusive_top: int = 32) -> Assembly:
     """One pose per piece from the pairwise hypotheses (module docstring, stage 3; ``hyps``
     symmetric, as :func:`~.pairwise.pair_hypotheses` and :func:`~.pairwise.symmetric_hypotheses` give them).
 
@@ -172,7 +225,13 @@ def global_solve(points_PxNx3, mask_P, hyps: Hypotheses, min_score: float = MIN_
     disagreement with the current poses, ``s`` shrinking geometrically from ``sigma_start`` to
     ``cycle_tol``; per pair the hypothesis of the largest weight; weights normalised by the
     largest; ``ridge`` holds a piece with no edge where the tree left it). Pieces the tree does not
-    reach keep the identity and are not ``placed``."""
+    reach keep the identity and are not ``placed``.
+
+    With ``exclusive > 0`` and the pieces' contact weights ``contact [P, N]``, the tree is grown
+    by :func:`_exclusive_tree` instead: among the ``exclusive_top`` best candidate edges (any kept
+    hypothesis, not only each pair's best), each step prefers the one whose new piece collides
+    least (within ``exclusive_radius``) with the outer surfaces of the placed pieces and with
+    walls that a placed piece already covers."""
     P = points_PxNx3.shape[0]
     mask = mask_P.astype(bool)
     anchor = g.largest_part(points_PxNx3[None], mask[None])[0]
@@ -184,7 +243,12 @@ def global_solve(points_PxNx3, mask_P, hyps: Hypotheses, min_score: float = MIN_
     cs = jnp.where(cycles, cs * (1.0 + support) / (1.0 + tri[..., None]), cs)     # cycles may be traced
     best_c = jnp.argmax(jnp.where(ok_c, cs, -1.0), -1)
     best_s = jnp.max(jnp.where(ok_c, cs, 0.0), -1)
-    R, t, parent, reached = _spanning_tree(anchor, edge, best_s, cR, ct, best_c)
+    if exclusive > 0 and contact_PxN is not None:
+        R, t, parent, reached = _exclusive_tree(anchor, edge, cs, ok_c, cR, ct, points_PxNx3,
+                                                (contact_PxN >= 0.5) & mask[:, None], exclusive, exclusive_radius,
+                                                exclusive_top)
+    else:
+        R, t, parent, reached = _spanning_tree(anchor, edge, best_s, cR, ct, best_c)
     tree_R, tree_t = R, t
     fixed = (jnp.arange(P) == anchor) | ~mask
     mom_i = (mom[0][:, None, None], mom[1][:, None, None])

@@ -1,0 +1,204 @@
+#!/usr/bin/env python3
+"""Pieces assembled without point matches: every pair registered on its contact points alone
+(``jax_assembly.solve.register.contact_hypotheses``: seeded trimmed ICP between the two pieces'
+top-K contact points, the best distinct motions kept), then the same global solve as the matching
+oracle (``solve.global_solve``: cycle support, spanning tree, joint refinement). The contact
+weights are the true contact points (``--contact true``: the points of a piece within ``--eps`` of
+another piece in the assembled frame, all of a piece's interfaces together, the information the
+greedy assembly's oracle had) or a shipped contact head's probabilities (``--contact
+mating_contact``). Rows report what ``matching_oracle.py``'s do (pairwise success, non-touching
+pairs accepted, PA* of the solve and of its tree, PA with the anchor given, seconds per sample
+after compilation):
+
+    python -u scripts/matching/register_oracle.py --limit 24 --out docs/results/matching/register.val24.json
+
+``python scripts/matching/register_oracle.py --table FILE...`` prints results files as one table.
+"""
+import argparse
+import functools
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import open_benchmark_split, write_json  # noqa: E402  (scripts/common.py)
+from matching_oracle import _pair_correct, _true  # noqa: E402
+from jax_assembly import metrics, solve
+from jax_assembly.solve import register
+
+
+
+@functools.lru_cache(maxsize=None)
+def _pipeline(opts, min_score, solve_iters, cycles):
+    kw = dict(opts)
+    exclusive = kw.pop("exclusive")
+
+    def one(p, m, c, k):
+        hyps = register.contact_hypotheses(p, m, c, k, **kw)
+        return solve.global_solve(p, m, hyps, min_score=min_score, iters=solve_iters, cycles=cycles, contact_PxN=c,
+                                  exclusive=exclusive), hyps
+
+    return jax.jit(lambda p, m, c, k: jax.vmap(one)(p, m, c, jax.random.split(k, p.shape[0])))
+
+
+@functools.lru_cache(maxsize=None)
+def _head(name):
+    from jax_assembly.model import forward
+    from jax_assembly.train import load_checkpoint
+    params, cfg = load_checkpoint(name)
+    if not cfg.model.contact_head:
+        raise SystemExit(f"{name}: the model has no contact head (model.contact_head=False)")
+    return jax.jit(lambda p, m: jax.nn.sigmoid(forward(params, p, m, cfg.model, refine=False)["contact_logits"]))
+
+
+def contact_weights(kind, pts, mask, truth):
+    if kind == "true":
+        return (jnp.sum(truth.weight, 2) > 0).astype(pts.dtype)                          # B x P x N
+    return _head(kind)(pts, mask)
+
+
+def run_row(ds, n, args, opts):
+    acc = {k: [] for k in ("pa_star", "pa_star_tree", "pa_anchor_given", "parts")}
+    pair_ok, pair_any, false_acc, nonneigh, placed = [], [], 0, 0, []
+    seconds, compile_s = 0.0, 0.0
+    fn = _pipeline(tuple(sorted(opts.items())), args.min_score, args.solve_iters, not args.no_cycles)
+    key = jax.random.PRNGKey(args.seed)
+    for bi, lo in enumerate(range(0, n, args.batch)):
+        idx = args.start + np.arange(lo, min(n, lo + args.batch)) * args.every
+        b = ds.batch(idx)
+        pts, mask, R, t = (jnp.asarray(b[k]) for k in ("points", "mask", "rot", "trans"))
+        kb = jax.random.fold_in(key, bi)
+        truth = _true(args.eps, 0)(pts, mask, R, t, jax.random.split(kb, len(idx)))
+        touch = np.asarray(jnp.sum(truth.weight, -1) + jnp.swapaxes(jnp.sum(truth.weight, -1), 1, 2))
+        c = contact_weights(args.contact, pts, mask, truth)
+        t0 = time.perf_counter()
+        sol, hyps = fn(pts, mask, c, jax.random.fold_in(kb, 7))
+        jax.block_until_ready(sol.rot)
+        dt = time.perf_counter() - t0
+        if bi == 0:   # the first call compiles: time it again
+            compile_s = dt
+            t0 = time.perf_counter()
+            sol, hyps = fn(pts, mask, c, jax.random.fold_in(kb, 7))
+            jax.block_until_ready(sol.rot)
+            dt = time.perf_counter() - t0
+        seconds += dt
+        met = metrics.object_metrics(pts, mask, sol.rot, sol.trans, R, t)
+        tree = metrics.object_metrics(pts, mask, sol.tree_rot, sol.tree_trans, R, t)
+        Ra, ta = metrics.anchored_poses(sol.rot, sol.trans, R, t, sol.anchor)
+        given = metrics.object_metrics(pts, mask, Ra, ta, R, t)
+        acc["pa_star"] += list(np.asarray(met["pa_anchored"]))
+        acc["pa_star_tree"] += list(np.asarray(tree["pa_anchored"]))
+        acc["pa_anchor_given"] += list(np.asarray(given["pa"]))
+        acc["parts"] += list(np.asarray(b["num_parts"]).astype(int))
+        maskn = np.asarray(mask)
+        accepted = np.asarray(sol.accepted)
+        for s in range(len(idx)):
+            ok = np.asarray(_pair_correct(pts[s], R[s], t[s], hyps.rot[s], hyps.trans[s]))
+            P = maskn.shape[1]
+            upper = np.triu(np.ones((P, P), bool), 1) & maskn[s][:, None] & maskn[s][None, :]
+            neigh = upper & (touch[s] >= args.min_touch)
+            good = np.asarray(hyps.score[s]) > 0
+            pair_ok += list(ok[..., 0][neigh] & good[..., 0][neigh])
+            pair_any += list(np.any(ok & good, -1)[neigh])
+            non = upper & (touch[s] == 0)
+            nonneigh += int(non.sum())
+            false_acc += int((accepted[s] & non).sum())
+            placed.append(float(np.asarray(sol.placed[s])[maskn[s]].mean()))
+        print(f"  {lo + len(idx)} samples: PA* {100 * np.mean(acc['pa_star']):.1f} % (tree "
+              f"{100 * np.mean(acc['pa_star_tree']):.1f} %), pairs {100 * np.mean(pair_ok):.1f} / "
+              f"{100 * np.mean(pair_any):.1f} %, {dt / len(idx):.2f} s/sample", flush=True)
+    parts = np.asarray(acc["parts"])
+    by = {}
+    for name, sel in (("2-3", parts <= 3), ("4-5", (parts >= 4) & (parts <= 5)), ("6-8", parts >= 6)):
+        if sel.any():
+            by[name] = {"samples": int(sel.sum()), "pa_star": float(np.mean(np.asarray(acc["pa_star"])[sel]))}
+    return {
+        **opts, "contact": args.contact, "samples": int(len(parts)),
+        "pa_star": float(np.mean(acc["pa_star"])), "pa_star_tree": float(np.mean(acc["pa_star_tree"])),
+        "pa_anchor_given": float(np.mean(acc["pa_anchor_given"])),
+        "pair_success": float(np.mean(pair_ok)), "pair_success_any": float(np.mean(pair_any)),
+        "neighbour_pairs": int(len(pair_ok)), "non_touching_pairs": nonneigh, "non_touching_accepted": false_acc,
+        "placed": float(np.mean(placed)), "by_pieces": by,
+        "seconds_per_sample": seconds / len(parts), "compile_seconds": compile_s,
+    }
+
+
+def table(paths):
+    head = ("| contact points | candidates | seeds (anchors x 2 x turns) | ICP rounds | dense finish | overlap | exclusive walls | pairs right (best / any kept) % "
+            "| non-touching pairs accepted | PA* % | PA* of the tree alone % | PA, anchor given % | s / sample |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for path in paths:
+        with open(path) as f:
+            doc = json.load(f)
+        for r in doc["rows"]:
+            lines.append(
+                f"| {r['contact']} | {r['candidates']} | {r['anchors']} x 2 x {r['turns']} = {2 * r['anchors'] * r['turns']} "
+                f"| {r['iters']} | {r.get('finish', 0) or '-'} | {r['overlap']} | {r.get('exclusive', 0) or '-'} | {100 * r['pair_success']:.1f} / {100 * r['pair_success_any']:.1f} "
+                f"| {r['non_touching_accepted']} of {r['non_touching_pairs']} | **{100 * r['pa_star']:.1f}** "
+                f"| {100 * r['pa_star_tree']:.1f} | {100 * r['pa_anchor_given']:.1f} | {r['seconds_per_sample']:.2f} |")
+    return "\n".join(lines)
+
+
+def main():
+    if sys.argv[1:2] == ["--table"]:
+        print(table(sys.argv[2:]))
+        return
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="fracture")
+    p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--limit", type=int, default=24, help="this many samples (0: the whole split)")
+    p.add_argument("--every", type=int, default=1, help="take every k-th sample of the split")
+    p.add_argument("--start", type=int, default=0, help="the first sample")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--eps", type=float, default=solve.EPS, help="radius of a true contact")
+    p.add_argument("--contact", default="true", help="'true' (the ground truth) or a checkpoint with a contact head")
+    p.add_argument("--candidates", type=int, nargs="+", default=[64])
+    p.add_argument("--anchors", type=int, nargs="+", default=[16])
+    p.add_argument("--turns", type=int, default=8)
+    p.add_argument("--iters", type=int, nargs="+", default=[8])
+    p.add_argument("--radius", type=float, default=0.15)
+    p.add_argument("--tol", type=float, default=solve.TOL)
+    p.add_argument("--keep", type=int, default=4)
+    p.add_argument("--overlap", type=float, nargs="+", default=[0.0])
+    p.add_argument("--finish", type=int, nargs="+", default=[0], help="dense finishing rounds (0: none)")
+    p.add_argument("--fine", type=float, default=register.FINE)
+    p.add_argument("--exclusive", type=float, nargs="+", default=[0.0],
+                   help="the global solve's tree avoids laying two pieces on one wall (0: the plain tree)")
+    p.add_argument("--min-score", type=float, default=solve.MIN_SCORE)
+    p.add_argument("--solve-iters", type=int, default=8)
+    p.add_argument("--no-cycles", action="store_true")
+    p.add_argument("--min-touch", type=int, default=6)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out")
+    args = p.parse_args()
+    ds = open_benchmark_split(args.preset, args.root, args.split)
+    n = (len(ds) - args.start) // args.every
+    n = min(args.limit, n) if args.limit else n
+    rows = []
+    for K in args.candidates:
+        for A in args.anchors:
+            for it in args.iters:
+                for ov, fin, ex in ((o, f, e) for o in args.overlap for f in args.finish for e in args.exclusive):
+                    opts = dict(candidates=K, anchors=A, turns=args.turns, iters=it, radius=args.radius,
+                                tol=args.tol, keep=args.keep, overlap=ov, finish=fin, fine=args.fine, exclusive=ex)
+                    print(f"row {opts}", flush=True)
+                    rows.append(run_row(ds, n, args, opts))
+                    r = rows[-1]
+                    print(f"  -> PA* {100 * r['pa_star']:.1f} %, pairs {100 * r['pair_success']:.1f} / "
+                          f"{100 * r['pair_success_any']:.1f} %, non-touching accepted {r['non_touching_accepted']} "
+                          f"of {r['non_touching_pairs']}, {r['seconds_per_sample']:.2f} s/sample "
+                          f"(compile {r['compile_seconds']:.0f} s)", flush=True)
+                    if args.out:
+                        write_json(args.out, {"command": " ".join(sys.argv), "split": args.split,
+                                              "eps": args.eps, "min_touch": args.min_touch, "rows": rows})
+
+
+if __name__ == "__main__":
+    main()
