@@ -76,8 +76,12 @@ class ModelConfig:
                                      # searching every part where the network put it; needs refine_starts > 1
     refine_prior: float = 0.1        # the search's penalty per radian of turn from the network's relative
                                      # rotations (0: the contact points alone decide)
-    refine_overlap: float = 0.0      # greedy assembly: penalty for a pair whose registration lays the moving part's
-                                     # outer surface (low contact logits) onto the other part (0 = off)
+    refine_overlap: float = 0.0      # greedy assembly or registration: penalty for a pair whose registration lays
+                                     # the moving part's outer surface (low contact logits) onto the other part (0 = off)
+    refine_register: bool = False    # instead of the ICP: every pair of parts registered on their contact points
+                                     # alone (seeded trimmed ICP), the parts placed along a spanning tree from the
+                                     # largest that lays one part per wall (solve.assemble_contacts); the network
+                                     # poses the largest part only (and any part the tree does not reach)
 
     # -- object stage (jax_assembly.model.object_pose; inference only)
     object_pose: bool = False        # a second network poses the union of the parts as the first stages placed
@@ -108,7 +112,7 @@ MODEL_SECTIONS = {
                   "vn_head_channels"),
     "contact_head": ("contact_head", "contact_mlp"),
     "solve": ("refine_iters", "refine_fraction", "refine_consensus", "refine_starts", "refine_greedy", "refine_prior",
-              "refine_overlap"),
+              "refine_overlap", "refine_register"),
     "object": ("object_pose",),
     "training": ("recon", "recon_points", "recon_widths", "te", "te_frame", "adv", "disc_widths", "disc_points"),
 }

@@ -142,6 +142,27 @@ def mating_object() -> Config:
     return dataclasses.replace(c, name="mating_object")
 
 
+def fracture_register() -> Config:
+    """The fracture recipe at the shipped widths (16/64) with an MLP contact head
+    (``loss.contact``), warm-started from the shipped ``fracture`` model (``train.init_partial``:
+    the head starts fresh), and at inference every pair of pieces registered on the predicted
+    contact points, the pieces placed along a spanning tree that lays one piece per wall
+    (``model.refine_register``, overlap factor 2; docs/research/matching.md, "Registration on
+    contact points, without matches").
+
+    Expected: 1500 steps at about 0.5 s per step on 2 cores, about 15 minutes, then the
+    evaluation at step 1500 with the registration (224 validation samples at about 4 s each, about
+    15 minutes; and the ``fracture`` data). The shipped ``fracture_register`` is the last
+    checkpoint of a run with these settings given as ``--set`` on ``--config fracture``; its test
+    split figures are in jax_assembly/pretrained/fracture_register/README.md."""
+    c = _replace(fracture(), model=dict(fa_channels=16, fa_width=64, contact_head=True, contact_mlp=64,
+                                        refine_register=True, refine_overlap=2.0),
+                 loss=dict(contact=1.0),
+                 train=dict(steps=1500, lr=3e-4, eval_every=1500, ckpt_every=250, init_from="fracture",
+                            init_partial=True))
+    return dataclasses.replace(c, name="fracture_register")
+
+
 def fracture20() -> Config:
     """Synthetic multi-part fractures, 2..20 pieces (the Breaking Bad benchmark's protocol).
 
@@ -268,7 +289,7 @@ def ablation(base: str | None, which: str) -> Config:
     return dataclasses.replace(_replace(c, model=changes[which]), name=f"{c.name}_{which}")
 
 
-_BASES = {"default": default, "mating": mating, "mating_contact": mating_contact, "mating_object": mating_object, "fracture": fracture, "fracture20": fracture20, "smoke": smoke,
+_BASES = {"default": default, "mating": mating, "mating_contact": mating_contact, "mating_object": mating_object, "fracture": fracture, "fracture_register": fracture_register, "fracture20": fracture20, "smoke": smoke,
           "probe": probe, "mating_paper": mating_paper, "fracture_paper": fracture_paper}
 NAMES = tuple(_BASES)
 

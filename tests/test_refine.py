@@ -190,15 +190,19 @@ CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, cor
 
 
 @pytest.mark.parametrize("starts,greedy,extra", [
-    (0, False, {}), (6, False, {}), (6, True, {}), (6, True, dict(contact_mlp=8, refine_overlap=1.0))],
-    ids=["icp", "search", "greedy", "greedy-mlp-overlap"])
+    (0, False, {}), (6, False, {}), (6, True, {}), (6, True, dict(contact_mlp=8, refine_overlap=1.0)),
+    (0, False, dict(contact_mlp=8, refine_iters=0, refine_consensus=False, refine_register=True, refine_overlap=2.0))],
+    ids=["icp", "search", "greedy", "greedy-mlp-overlap", "register"])
 def test_refined_assembly_keeps_the_contract(starts, greedy, extra):
     """Every part moved by its own uniformly random rotation and shift: the refined assembly is
     unchanged; the parts' order does not matter; training sees the network's own poses. Without
-    the search over starts, with it, with the greedy assembly, and with the greedy assembly of an
-    MLP contact head with its overlap penalty."""
+    the search over starts, with it, with the greedy assembly, with the greedy assembly of an
+    MLP contact head with its overlap penalty, and with the registration of every pair on its
+    contact points (``model.refine_register``)."""
     cfg = dataclasses.replace(CFG, refine_starts=starts, refine_greedy=greedy, **extra)
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    if cfg.refine_register:   # the registration reads probabilities: lift the untrained head's above one half
+        params["gen"]["encoder"]["contact"]["b"] = params["gen"]["encoder"]["contact"]["b"] + 2.0
     fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))
     b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
     pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
@@ -274,6 +278,12 @@ def test_refinement_needs_the_contact_head():
     with pytest.raises(ValueError, match="refine_overlap"):
         ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_greedy=True, refine_starts=4,
                                                                   refine_overlap=-1.0))
+    register = dict(refine_iters=0, refine_consensus=False, refine_register=True)
+    with pytest.raises(ValueError, match="refine_register"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, contact_head=False, **register))
+    with pytest.raises(ValueError, match="refine_register"):
+        ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, **{**register, "refine_iters": 4}))
+    ja.init_params(jax.random.PRNGKey(0), dataclasses.replace(CFG, refine_overlap=2.0, **register))
 
 
 def test_consensus_moves_the_refined_assembly_rigidly_towards_the_network():

@@ -51,23 +51,32 @@ def test_seeds_put_the_anchor_on_its_partner_with_opposed_or_parallel_normals():
         np.testing.assert_allclose(np.linalg.norm(c[4], axis=-1), 1, atol=1e-5)
         np.testing.assert_allclose(np.sum(np.asarray(c[3]) * np.asarray(c[4]), -1), 0, atol=1e-5)
     anchors, turns = 3, 4
-    R, t = rg._seeds(ca, cb, jax.random.PRNGKey(3), anchors, turns)
+    R, t = rg._seeds(ca, cb, anchors, turns)
     R, t = np.asarray(R), np.asarray(t)
     assert R.shape == (anchors * 2 * turns, 3, 3)
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
     np.testing.assert_allclose(np.linalg.det(R), 1, atol=1e-5)
     xa, na, xb, nb = (np.asarray(v) for v in (ca[2], ca[3], cb[2], cb[3]))
     for s in range(len(R)):
-        # some anchor pair (a, b) of the draw: a lands on b, a's normal on -b's or +b's
-        on = [(a, b) for a in range(40) for b in range(40) if np.allclose(R[s] @ xa[a] + t[s], xb[b], atol=1e-4)]
-        assert on, s
-        a, b = on[0]
+        # the seed's anchor pair (a, b): a lands on b, a's normal on -b's or +b's
+        ra, rb = rg.anchor_pairs(40, anchors)
+        a, b = ra[s // (2 * turns)], rb[s // (2 * turns)]
+        np.testing.assert_allclose(R[s] @ xa[a] + t[s], xb[b], atol=1e-4)
         sign = -1.0 if (s // turns) % 2 == 0 else 1.0
         np.testing.assert_allclose(R[s] @ na[a], sign * nb[b], atol=1e-4)
     # the turns of one anchor pair differ by 2 pi / turns about b's normal
     a_turn = R[1] @ R[0].T
     angle = np.arccos(np.clip((np.trace(a_turn) - 1) / 2, -1, 1))
     np.testing.assert_allclose(angle, 2 * np.pi / turns, atol=1e-4)
+
+
+@pytest.mark.parametrize("A", [1, 2, 4, 8, 12, 16, 32])
+def test_anchor_pairs_are_an_involution_over_spread_ranks(A):
+    ra, rb = rg.anchor_pairs(64, A)
+    assert len(ra) == A and len(set(ra.tolist())) == A and ra.min() == 0 and ra.max() < 64
+    pairs = set(zip(ra.tolist(), rb.tolist()))
+    assert pairs == set(zip(rb.tolist(), ra.tolist()))        # (b, a) draws the pairs (a, b) does
+    assert sorted(rb.tolist()) == sorted(ra.tolist())
 
 
 def test_icp_and_dense_finish_recover_a_known_motion():
@@ -139,6 +148,32 @@ def test_hypotheses_move_with_uniformly_random_poses_of_the_inputs():
             b = g.apply_pose(h2.rot[i, j, 0], h2.trans[i, j, 0], moved[i])
             assert float(jnp.sqrt(jnp.mean(jnp.sum((a - b) ** 2, -1)))) < 1e-3, (i, j)
             np.testing.assert_allclose(float(h2.score[i, j, 0]), float(h.score[i, j, 0]), rtol=1e-4)
+            checked += 1
+    assert checked >= 2
+
+
+def test_permuting_the_pieces_permutes_the_hypotheses():
+    """The anchors are fixed ranks paired by an involution, the candidates' jitter is one for
+    every piece and the suppression compares both pieces: a pair registered the other way round
+    gives the inverse motions, so the pieces' order does not matter (to float32 roundings; held on
+    the pairs whose two best scores differ, where a rounding cannot swap them)."""
+    pts, mask, rot, trans, contact = _cut(3, seed=5)
+    fn = _hyps(3)
+    key = jax.random.PRNGKey(2)
+    h = fn(pts, mask, contact, key)
+    perm = np.array([2, 0, 1])
+    hp = fn(pts[perm], mask[perm], contact[perm], key)
+    checked = 0
+    for a in range(3):
+        for b in range(3):
+            i, j = perm[a], perm[b]
+            if i == j or float(h.score[i, j, 0]) <= float(h.score[i, j, 1]) + 0.5 or float(h.score[i, j, 0]) < 6:
+                continue
+            x = pts[i]
+            want = g.apply_pose(h.rot[i, j, 0], h.trans[i, j, 0], x)
+            got = g.apply_pose(hp.rot[a, b, 0], hp.trans[a, b, 0], x)
+            assert float(jnp.sqrt(jnp.mean(jnp.sum((want - got) ** 2, -1)))) < 1e-3, (i, j)
+            np.testing.assert_allclose(float(hp.score[a, b, 0]), float(h.score[i, j, 0]), rtol=1e-4)
             checked += 1
     assert checked >= 2
 

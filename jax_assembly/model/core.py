@@ -30,7 +30,7 @@ from ..solve.icp import refine_poses
 from .norm_state import encode_parts_batch_norm, init_stats, uses_batch_norm
 
 __all__ = ["model_config", "object_stage_config", "init_params", "forward", "centre_parts", "encode", "pose", "solve", "moves_network_poses",
-           "solve_settings", "object_pose", "assemble", "decode", "encode_whole", "discriminate", "count_params",
+           "solve_settings", "register_parts", "object_pose", "assemble", "decode", "encode_whole", "discriminate", "count_params",
            "validate_inputs"]
 
 _TE_FRAMES = ("input", "assembled")
@@ -88,9 +88,15 @@ def _check_sections(cfg):
                          f"model.refine_starts > 1 (got {cfg.refine_starts})")
     if cfg.refine_prior < 0:
         raise ValueError(f"model.refine_prior must be >= 0; got {cfg.refine_prior}")
-    if cfg.refine_overlap < 0 or (cfg.refine_overlap and not cfg.refine_greedy):
-        raise ValueError("model.refine_overlap penalises the greedy assembly's pairs: it needs model.refine_greedy=True "
-                         f"and must be >= 0 (got {cfg.refine_overlap})")
+    if cfg.refine_overlap < 0 or (cfg.refine_overlap and not (cfg.refine_greedy or cfg.refine_register)):
+        raise ValueError("model.refine_overlap penalises the greedy assembly's or the registration's pairs: it needs "
+                         f"model.refine_greedy=True or model.refine_register=True and must be >= 0 (got {cfg.refine_overlap})")
+    if cfg.refine_register and not cfg.contact_head:
+        raise ValueError("model.refine_register registers the parts on their predicted contact points: it needs "
+                         "model.contact_head=True (a model trained with loss.contact)")
+    if cfg.refine_register and (cfg.refine_iters or cfg.refine_starts or cfg.refine_greedy or cfg.refine_consensus):
+        raise ValueError("model.refine_register replaces the ICP, its search and the greedy assembly: leave "
+                         "model.refine_iters, refine_starts, refine_greedy and refine_consensus at their defaults")
     # training
     if cfg.te_frame not in _TE_FRAMES:
         raise ValueError(f"unknown te_frame {cfg.te_frame!r}; expected one of {_TE_FRAMES}")
@@ -254,22 +260,59 @@ def solve_settings(config) -> dict:
     """The geometric solve's section (``model.refine_*``) as the keywords of
     :func:`~jax_assembly.solve.icp.refine_poses` (``refine_iters`` -> ``iters``, ...)."""
     cfg = model_config(config)
-    return {name[len("refine_"):]: getattr(cfg, name) for name in MODEL_SECTIONS["solve"]}
+    return {name[len("refine_"):]: getattr(cfg, name) for name in MODEL_SECTIONS["solve"] if name != "refine_register"}
 
 
 def moves_network_poses(config) -> bool:
     """Whether inference moves the network's poses further: the geometric solve
-    (``model.refine_iters``) or the object stage (``model.object_pose``). Their discrete choices
-    may flip under a rounding, so tests hold such poses to the part-accuracy threshold."""
+    (``model.refine_iters`` or ``model.refine_register``) or the object stage (``model.object_pose``).
+    Their discrete choices may flip under a rounding, so tests hold such poses to the part-accuracy
+    threshold."""
     cfg = model_config(config)
-    return bool(cfg.refine_iters or cfg.object_pose)
+    return bool(cfg.refine_iters or cfg.refine_register or cfg.object_pose)
 
 
 def solve(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, config):
     """The geometric solve (section ``solve``; inference only): the network's poses finished on
     the parts' predicted contact points, by ICP, the search over start rotations or the greedy
-    pairwise assembly (:func:`~jax_assembly.solve.icp.refine_poses`) -> ``(rot, trans)``."""
+    pairwise assembly (:func:`~jax_assembly.solve.icp.refine_poses`), or with
+    ``model.refine_register`` by :func:`register_parts` -> ``(rot, trans)``."""
+    cfg = model_config(config)
+    if cfg.refine_register:
+        return register_parts(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, cfg)
     return refine_poses(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, **solve_settings(config))
+
+
+REGISTER_SEED = 0
+"""The key of :func:`register_parts`' seed draws (``jax.random.PRNGKey(REGISTER_SEED)``): fixed, so
+one input gives one assembly."""
+
+
+def register_parts(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, config):
+    """``model.refine_register``: the parts' contact probabilities (the sigmoid of the contact
+    logits) -> :func:`jax_assembly.solve.assemble_contacts` per sample (every pair registered on
+    its contact points from seeded starts, the overlap factor ``model.refine_overlap``, the
+    exclusive spanning tree from the largest part; no joint refinement, which measured worse on
+    these hypotheses: docs/research/matching.md). Its poses are relative to the largest part's
+    input frame; the network's pose of that part places the whole assembly, and a part the tree
+    does not reach keeps the network's pose. The seed draws, the top-K candidates and the tree's
+    choices are discontinuities (fixed by :data:`REGISTER_SEED`); the pairs are drawn by the parts'
+    slots, so permuting the parts can change an assembly (within the solve's discrete choices)."""
+    from ..solve import assemble_contacts
+    cfg = model_config(config)
+    mask = mask_BxP.astype(bool)
+    prob = jax.nn.sigmoid(contact_BxPxN) * mask[..., None]
+    key = jax.random.PRNGKey(REGISTER_SEED)
+    fn = functools.partial(assemble_contacts, overlap=cfg.refine_overlap, exclusive=2.0, solve_iters=0)
+    sol, _ = jax.vmap(lambda p, m, c: fn(p, m, c, key))(parts_BxPxNx3, mask, prob)
+    B, P = mask.shape
+    Ra = R_BxPx3x3[jnp.arange(B), sol.anchor]                                             # B x 3 x 3
+    ta = trans_BxPx3[jnp.arange(B), sol.anchor]
+    R = jnp.einsum("bij,bpjk->bpik", Ra, sol.rot)
+    t = jnp.einsum("bij,bpj->bpi", Ra, sol.trans) + ta[:, None]
+    reached = (sol.parent >= 0) | (jnp.arange(P)[None] == sol.anchor[:, None])
+    use = reached & mask
+    return (jnp.where(use[..., None, None], R, R_BxPx3x3), jnp.where(use[..., None], t, trans_BxPx3))
 
 
 def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=True, train=False):
@@ -298,13 +341,13 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
     centred, centroid = centre_parts(parts_BxPxNx3, mask)
     out = encode(gen, centred, cfg, whole_BxNx3, params.get("stats"), mask, train)
     out.update(pose(gen, out["F"], out["inv"], centroid, mask, cfg), centroid=centroid)
-    if refine and cfg.refine_iters:
+    if refine and (cfg.refine_iters or cfg.refine_register):
         out.update(rot_net=out["rot"], trans_net=out["trans"])
         out["rot"], out["trans"] = solve(parts_BxPxNx3, mask, out["rot"], out["trans"], out["contact_logits"], cfg)
     if refine and cfg.object_pose:
         out.update(rot_parts=out["rot"], trans_parts=out["trans"])
         out["rot"], out["trans"] = object_pose(gen["object"], parts_BxPxNx3, mask, out["rot"], out["trans"], cfg)
-    if refine and (cfg.refine_iters or cfg.object_pose):
+    if refine and (cfg.refine_iters or cfg.refine_register or cfg.object_pose):
         # the solve composes many rotations (ICP rounds, pairs grown from pairs, the object's turn):
         # float32 products drift from orthonormal by ~1e-6; hand out the nearest rotations
         # (padded parts keep their exact identity)

@@ -9,8 +9,8 @@ For every unordered pair ``(i, j)``:
    at each its local surface normal (the least principal axis of its ``normal_k`` nearest points
    of the piece; sign arbitrary) and a reference direction in its tangent plane (towards the
    weighted mean of the piece's candidates).
-2. **Seeds.** ``anchors`` pairs ``(a, b)`` of a candidate of i and one of j, drawn with the
-   pair's key in proportion to the weights; for each, ``turns`` turns about the normal and both
+2. **Seeds.** ``anchors`` pairs ``(a, b)`` of a candidate of i and one of j, at fixed ranks of
+   the two candidate lists (:func:`anchor_pairs`; no draw, and the same pairs for ``(j, i)``); for each, ``turns`` turns about the normal and both
    normal orientations (a fracture face meets its partner with opposed normals, the two sides
    of a thin wall's cut with parallel ones): the rotation that takes ``a``'s frame (normal,
    reference direction) to ``b``'s turned frame, and the translation that puts ``a`` on ``b``.
@@ -27,10 +27,12 @@ For every unordered pair ``(i, j)``:
    differ by more than ``tol`` RMS on the piece's probe points (non-maximum suppression), best
    first, as :class:`~.pairwise.Hypotheses` that :func:`~.synchronize.global_solve` takes.
 
-Discontinuities, fixed by ``key`` and the inputs: the top-K candidates (a point crossing the
-K-th weight enters or leaves the set), the seed draws (one key per pair, ``fold_in(fold_in(key, i),
-j)``), the nearest-neighbour choices of the ICP, the radius cut, the suppression and the ordering
-of near-equal scores.
+Discontinuities, fixed by ``key`` and the inputs: the top-K candidates and their order (a point
+crossing another's weight swaps their ranks, and so the anchors; ties are broken by one jitter drawn
+from ``key`` for every piece), the nearest-neighbour choices of the ICP, the radius cut, the
+suppression and the ordering of near-equal scores. Nothing depends on the pieces' order: a pair
+registered the other way round gives the inverse motions (tested), so permuting the pieces
+permutes the hypotheses.
 """
 from __future__ import annotations
 
@@ -41,10 +43,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import geometry as g
-from .pairwise import TOL, Hypotheses, _apply, _overlap_share, _pair_key, _probe_points, symmetric_hypotheses
+from .pairwise import TOL, Hypotheses, _apply, _overlap_share, _probe_points, symmetric_hypotheses
 from .rigid import rigid_fit
 
-__all__ = ["FINE", "candidate_frames", "register_pair", "contact_hypotheses"]
+__all__ = ["FINE", "anchor_pairs", "candidate_frames", "register_pair", "contact_hypotheses"]
 
 FINE = 0.02
 """The dense finish's last radius and its inlier distance: two sides of one fracture surface lie
@@ -84,13 +86,24 @@ def _frame(n_x3, u_x3):
     return jnp.stack([n_x3, u_x3, jnp.cross(n_x3, u_x3)], -1)                              # columns
 
 
-def _seeds(ca, cb, key, anchors, turns):
+def anchor_pairs(K: int, anchors: int):
+    """The seeds' anchor pairs: ``(ranks of a [A], ranks of b [A])`` among the two pieces'
+    candidates (sorted by contact weight, best first): ``A`` ranks spread evenly over the ``K``,
+    the s-th of a paired with the ``(c s mod A)``-th of b, where ``c^2 = 1 mod A`` (``c = A/2 - 1``
+    where ``A`` is a multiple of 4 from 8 on, else ``A - 1``). The pairing is an involution, so
+    registering b on a draws the same pairs as a on b: the pipeline does not depend on the
+    pieces' order. Fixed numbers, no randomness."""
+    A = max(1, min(anchors, K))
+    ranks = (np.arange(A) * K) // A
+    c = A // 2 - 1 if A % 4 == 0 and A >= 8 else A - 1
+    return ranks, ranks[(np.arange(A) * c) % A]
+
+
+def _seeds(ca, cb, anchors, turns):
     """``(R [S, 3, 3], t [S, 3])``: the seeds of one pair (module doc, step 2)."""
     _, wa, xa, na, ua = ca
     _, wb, xb, nb, ub = cb
-    ka, kb = jax.random.split(key)
-    pa = jax.random.categorical(ka, jnp.log(jnp.maximum(wa, 1e-30)), shape=(anchors,))
-    pb = jax.random.categorical(kb, jnp.log(jnp.maximum(wb, 1e-30)), shape=(anchors,))
+    pa, pb = (jnp.asarray(r) for r in anchor_pairs(wa.shape[0], anchors))
     Fa = _frame(na[pa], ua[pa])                                                           # A x 3 x 3
     theta = 2 * jnp.pi * jnp.arange(turns) / turns
     c, s = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
@@ -165,17 +178,18 @@ def _finish(R, t, xa, wa, pa_Nx3, ona_N, xb, wb, pb_Nx3, onb_N, rounds, tol, fin
     return R, t, inl
 
 
-def register_pair(ca, cb, key, probe_Mx3, dense_a=None, dense_b=None, anchors: int = 16, turns: int = 8,
+def register_pair(ca, cb, probe_a, probe_b, dense_a=None, dense_b=None, anchors: int = 16, turns: int = 8,
                   iters: int = 8, radius: float = 0.15, tol: float = TOL, keep: int = 4, finish: int = 0,
                   fine: float = FINE):
     """Motions of piece a into piece b's frame from their candidates ``ca``, ``cb``
     (:func:`candidate_frames`): every seed (module doc, step 2) refined by the trimmed ICP, the
-    ``keep`` best by inlier weight that move ``probe`` (a's probe points) more than ``tol`` RMS
-    from every better one. With ``finish > 0`` every motion is first finished against the other
+    ``keep`` best by inlier weight that differ from every better one by more than ``tol`` RMS
+    (a's probe points ``probe_a`` moved by the motions, b's ``probe_b`` by their inverses: the same
+    test either way round). With ``finish > 0`` every motion is first finished against the other
     piece's dense contact points (``dense_a``, ``dense_b``: ``(points [N, 3], weight [N])``) and
     scored by its inliers within ``fine`` there (module doc, step 3). Returns ``(R [keep, 3, 3],
     t [keep, 3], inliers [keep])``, best first; an empty slot has the identity and inliers 0."""
-    R0, t0 = _seeds(ca, cb, key, anchors, turns)
+    R0, t0 = _seeds(ca, cb, anchors, turns)
     _, wa, xa, _, _ = ca
     _, wb, xb, _, _ = cb
     R, t, inl = jax.vmap(lambda R, t: _icp(R, t, xa, wa, xb, wb, iters, radius, tol))(R0, t0)
@@ -183,12 +197,15 @@ def register_pair(ca, cb, key, probe_Mx3, dense_a=None, dense_b=None, anchors: i
         (pa, qa), (pb, qb) = dense_a, dense_b
         R, t, inl = jax.vmap(lambda R, t: _finish(R, t, xa, wa, pa, qa >= 0.5, xb, wb, pb, qb >= 0.5, finish, tol,
                                                    fine))(R, t)
-    moved = _apply(R, t, probe_Mx3)                                                        # S x M x 3
+    Ri, ti = g.invert_pose(R, t)
+    moved_a = _apply(R, t, probe_a)                                                        # S x M x 3
+    moved_b = _apply(Ri, ti, probe_b)
 
     def nms(alive, _):
         best = jnp.argmax(jnp.where(alive, inl, -1.0))
         ok = alive[best]
-        d2 = jnp.mean(jnp.sum((moved - moved[best]) ** 2, -1), -1)
+        d2 = 0.5 * (jnp.mean(jnp.sum((moved_a - moved_a[best]) ** 2, -1), -1)
+                    + jnp.mean(jnp.sum((moved_b - moved_b[best]) ** 2, -1), -1))
         return alive & (d2 > tol * tol), (best, ok)
 
     _, (idx, ok) = jax.lax.scan(nms, jnp.ones(inl.shape, bool), None, length=keep)
@@ -210,19 +227,19 @@ def contact_hypotheses(points_PxNx3, mask_P, contact_PxN, key, candidates: int =
     registered at a time (memory, not results)."""
     P, N, _ = points_PxNx3.shape
     w = contact_PxN * mask_P[:, None].astype(contact_PxN.dtype)
-    keys = jax.vmap(lambda p: jax.random.fold_in(jax.random.fold_in(key, 1 << 20), p))(jnp.arange(P))
-    cand = jax.vmap(functools.partial(candidate_frames, candidates=candidates, normal_k=normal_k))(points_PxNx3, w, keys)
+    # one jitter for every piece: the candidates do not depend on the pieces' order
+    cand = jax.vmap(functools.partial(candidate_frames, candidates=candidates, normal_k=normal_k),
+                    (0, 0, None))(points_PxNx3, w, key)
     iu, ju = (jnp.asarray(a) for a in np.triu_indices(P, 1))
     pick = lambda c, i: jax.tree_util.tree_map(lambda x: x[i], c)
     probe = _probe_points(points_PxNx3)
-    pkeys = jax.vmap(_pair_key, (None, 0, 0))(key, iu, ju)
     fn = functools.partial(register_pair, anchors=anchors, turns=turns, iters=iters, radius=radius, tol=tol, keep=keep,
                            finish=finish, fine=fine)
     # the dense finish's targets: each piece's dense_k points of largest contact weight
     _, didx = jax.lax.top_k(w, min(dense_k, N))
     dense = (jnp.take_along_axis(points_PxNx3, didx[..., None], 1), jnp.take_along_axis(w, didx, 1))
     # pairs in chunks (lax.map), not all at once: the seeds' distance arrays are S x K x N per pair
-    R, t, inl = jax.lax.map(lambda a: fn(*a), (pick(cand, iu), pick(cand, ju), pkeys, probe[iu], pick(dense, iu),
+    R, t, inl = jax.lax.map(lambda a: fn(*a), (pick(cand, iu), pick(cand, ju), probe[iu], probe[ju], pick(dense, iu),
                                                pick(dense, ju)), batch_size=pair_chunk)
     m = mask_P.astype(bool)
     valid = (m[iu] & m[ju]).astype(inl.dtype)
