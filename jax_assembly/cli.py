@@ -227,7 +227,7 @@ def assemble_main(argv=None):
                    "shipped checkpoint NAME (mating or fracture), written first as point files to "
                    "example_NAME_I/ (or --out's folder + '_input'), then assembled with that checkpoint")
     p.add_argument("--checkpoint", help="run directory, checkpoint directory or shipped name (default: the best "
-                   "shipped one for the number of fragments: 'mating_object' for two, 'fracture' for 3..8)")
+                   "shipped one for the number of fragments: 'mating_object' for two, 'fracture_register' for 3..8)")
     p.add_argument("--out", help="output folder (default: <fragments>_assembled)")
     p.add_argument("--seed", type=int, default=0, help="surface-sampling seed")
     p.add_argument("--no-picture", action="store_true", help="skip the before/after PNG")

@@ -228,7 +228,7 @@ def test_error_cases(tmp_path, ckpt, capsys):
     os.remove(frag / "d_empty.obj")
     trimesh.creation.icosphere().export(str(frag / "d_sphere.obj"))
     # ... and the message names the shipped checkpoint that takes them
-    _expect_error([str(frag), "--checkpoint", ckpt], capsys, "4 fragments", "at most 3", "'fracture' takes 2..8")
+    _expect_error([str(frag), "--checkpoint", ckpt], capsys, "4 fragments", "at most 3", "'fracture_register' takes 2..8")
     single = tmp_path / "single"
     single.mkdir()
     trimesh.creation.box().export(str(single / "only.obj"))
@@ -277,9 +277,9 @@ def _clouds(folder, counts, seed=0):
 
 
 def test_the_default_checkpoint_is_the_best_shipped_one_for_the_fragment_count():
-    """Every shipped checkpoint is ranked; the two-part ones by their README row's test PA*
-    (so shipping a better one without re-ranking fails here); ``mating_object`` takes two
-    fragments, ``fracture`` 3..8, nothing shipped takes 9."""
+    """Every shipped checkpoint is ranked; the two-part ones and the 2..8-piece ones by their
+    README row's test PA* (so shipping a better one without re-ranking fails here);
+    ``mating_object`` takes two fragments, ``fracture_register`` 3..8, nothing shipped takes 9."""
     import re
     from jax_assembly.pretrained import BEST_FIRST, available, best_for, parts_range
     assert sorted(BEST_FIRST) == available()
@@ -292,7 +292,9 @@ def test_the_default_checkpoint_is_the_best_shipped_one_for_the_fragment_count()
             pa_star.setdefault(cells[1].strip("`"), float(cells[6].strip("*")))
     two = [n for n in BEST_FIRST if parts_range(n)[1] == 2]
     assert len(two) == 3 and two == sorted(two, key=lambda n: -pa_star[n]), pa_star
-    assert best_for(2) == "mating_object" and [best_for(n) for n in range(3, 9)] == ["fracture"] * 6
+    many = [n for n in BEST_FIRST if parts_range(n)[1] == 8]
+    assert len(many) == 2 and many == sorted(many, key=lambda n: -pa_star[n]), pa_star
+    assert best_for(2) == "mating_object" and [best_for(n) for n in range(3, 9)] == ["fracture_register"] * 6
     assert best_for(9) is None
 
 
@@ -308,12 +310,12 @@ def test_assemble_picks_that_checkpoint_and_names_a_preset_beyond_them(tmp_path,
 
     monkeypatch.setattr(jt, "load_checkpoint", load)
     _expect_error([_clouds(tmp_path / "two", [50, 50])], capsys, "not loaded: mating_object")
-    _expect_error([_clouds(tmp_path / "five", [50] * 5)], capsys, "not loaded: fracture")
+    _expect_error([_clouds(tmp_path / "five", [50] * 5)], capsys, "not loaded: fracture_register")
     # 9 fragments: no shipped checkpoint takes them; the message names a preset that does, and
     # nothing is loaded
     _expect_error([_clouds(tmp_path / "nine", [50] * 9)], capsys, "9 fragments", "more than 8",
                   "preset 'fracture20' (not shipped)", "bin/train --config fracture20")
-    assert asked == ["mating_object", "fracture"]
+    assert asked == ["mating_object", "fracture_register"]
     assert presets.get("fracture20").data.max_parts >= 9 and "fracture20" not in available()
 
 

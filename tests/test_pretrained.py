@@ -347,3 +347,46 @@ def test_shipped_object_model_poses_whole_objects_and_keeps_the_contact_stage():
 
     pa_object, pa_mating = whole_pa(params["gen"]["object"]), whole_pa(mating["gen"])
     assert pa_object >= 0.6 and pa_object >= pa_mating + 0.1, (pa_object, pa_mating)
+
+
+def test_shipped_register_model_places_pieces_relative_to_each_other():
+    """``fracture_register``: the shipped ``fracture`` network with a contact head, every pair of
+    pieces registered on the predicted contact points and the pieces placed along the exclusive
+    tree (``model.refine_register``). On its stored test-split samples (one per category, held out)
+    pieces land right relative to the largest one (PA*) at least as often as from the same
+    network's own poses, and the registration, not the network, places most of them. (Test split:
+    PA* 5.06 % against the network's 2.00 %, the README's table; on these 14 samples 1 of the 49
+    scored pieces against 0: too few to assert a margin, which the test split measures.)"""
+    import dataclasses
+
+    from jax_assembly import metrics
+    params, config = ja.load_checkpoint("fracture_register")
+    assert config.model.refine_register and config.model.contact_head
+    s = dict(np.load(os.path.join(os.path.dirname(pretrained_path("fracture_register")), "samples.npz")))
+    assert len(set(s["category"].tolist())) == 14 and s["mask"].sum(1).max() > 2
+    test_shapes, other_shapes = _split_shapes(config.data)
+    shapes = {i.rsplit("/", 1)[0] for i in s["sample_id"].tolist()}
+    assert shapes <= test_shapes and not shapes & other_shapes, shapes
+    pts, mask = s["points"], s["mask"]
+    anchor = metrics.anchor_index(pts, mask)
+
+    def anchored_pa(R, t):
+        Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
+        ok = np.asarray(metrics.part_correct(pts, Ra, ta, s["rot"], s["trans"]))
+        scored = np.asarray(mask).copy()
+        scored[np.arange(len(scored)), np.asarray(anchor)] = False
+        return float(ok[scored].mean())
+
+    plain = dataclasses.replace(config, model=dataclasses.replace(config.model, refine_register=False,
+                                                                  refine_overlap=0.0))
+    R, t = ja.assemble(params, pts, mask, config)
+    Rn, tn = ja.assemble(params, pts, mask, plain)
+    registered, own = anchored_pa(R, t), anchored_pa(Rn, tn)
+    assert registered >= own, (registered, own)
+    # relative to the largest part, the registration moved most pieces away from the network's place
+    Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
+    Rb, tb = metrics.anchored_poses(Rn, tn, s["rot"], s["trans"], anchor)
+    moved = np.asarray(metrics.part_correct(pts, Ra, ta, np.asarray(Rb), np.asarray(tb))) < 0.5
+    scored = np.asarray(mask).copy()
+    scored[np.arange(len(scored)), np.asarray(anchor)] = False
+    assert moved[scored].mean() > 0.5, moved[scored].mean()

@@ -11,11 +11,11 @@ __all__ = ["available", "pretrained_path", "reference_input", "DEFAULT", "BEST_F
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT = "fracture"
-BEST_FIRST = ("mating_object", "mating_contact", "mating", "fracture")
+BEST_FIRST = ("mating_object", "mating_contact", "mating", "fracture_register", "fracture")
 """The shipped checkpoints, best first where their part counts overlap: by PA* on generator 1.3's
 test split (two parts: ``mating_object`` 62.64 %, ``mating_contact`` 55.26 %, ``mating`` 32.44 %;
-the README's table); ``fracture`` is the one that takes more than two. What :func:`best_for` (and
-so ``bin/assemble`` without ``--checkpoint``) picks."""
+2..8 pieces: ``fracture_register`` 5.06 %, ``fracture`` 2.00 %; the README's table). What
+:func:`best_for` (and so ``bin/assemble`` without ``--checkpoint``) picks."""
 
 
 def available() -> list:
