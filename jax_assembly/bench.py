@@ -205,7 +205,17 @@ def _bench_matching_one(P, N, count, reps, opts, seed=0):
     err = np.sqrt(np.mean(np.sum((np.einsum("pij,pnj->pni", np.asarray(sol.rot) - R_rel, pts)
                                   + (np.asarray(sol.trans) - t_rel)[:, None]) ** 2, -1), -1))
     real = np.asarray(jnp.sum(matches.weight > 0, -1))
+    # the registration without matches (model.refine_register's stage, as the shipped
+    # fracture_register runs it) on the same pieces, from their true contact points
+    every = jax.jit(solve.true_matches)(pts, mask, rot, trans)                             # all of them
+    contact = solve.contact_points(every, P, N).astype(jnp.float32)                        # [P, N]
+    t0 = time.perf_counter()
+    reg = jit(lambda p, m, c, k: solve.assemble_contacts(p, m, c, k, exclusive=2.0, solve_iters=0)[0].rot
+              ).lower(pts, mask, contact, key).compile()
+    register_compile_s = time.perf_counter() - t0
+    t_reg = _median_time(lambda: reg(pts, mask, contact, key), reps)
     return {"pieces": P, "points": N, "matches_per_pair": count, "pairs": P * (P - 1) // 2,
+            "register_s": t_reg, "register_compile_s": register_compile_s,
             "touching_pairs": int(np.sum(np.triu(real + real.T, 1) > 0)),
             "s_per_object": t_all, "pair_hypotheses_s": t_pairs, "global_solve_s": t_glob, "compile_s": compile_s,
             "gflop": gflop_pairs + gflop_glob, "pair_hypotheses_gflop": gflop_pairs, "global_solve_gflop": gflop_glob,
@@ -226,7 +236,9 @@ def run_matching(parts=MATCHING_PARTS, num_points=512, count=20, reps=5, hypothe
     pipeline's floating-point operations (``gflop``: what the load of a shared machine does not
     change); ``placed`` and ``within_0.05``
     (pieces whose solved pose is within 0.05 RMS of the truth, relative to the anchor) say the solve
-    did its work. ``growth_exponent``: :func:`growth_exponent`."""
+    did its work. ``growth_exponent``: :func:`growth_exponent`. ``register_s``: the seconds per
+    object of the registration without matches on the same pieces from their true contact points
+    (:func:`jax_assembly.solve.assemble_contacts`, as ``model.refine_register`` runs it)."""
     opts = {"hypotheses": hypotheses, "keep": keep}
     rows = [_bench_matching_one(P, num_points, count, reps, opts) for P in parts]
     return {"rows": rows, "hypotheses": hypotheses, "keep": keep,
@@ -361,6 +373,8 @@ def _matching_rows(m):
     rows = [(f"matching solve, {r['pieces']} pieces ({r['matches_per_pair']} matches / pair)", ms(r["s_per_object"]),
              f"pairs {ms(r['pair_hypotheses_s'])} + global {ms(r['global_solve_s'])}; {1000 * r['gflop']:.1f} MFLOP; "
              f"compile {r['compile_s']:.1f} s; placed {r['placed']}/{r['pieces']}") for r in m["rows"]]
+    rows += [(f"registration on contact points, {r['pieces']} pieces", ms(r["register_s"]),
+              f"compile {r['register_compile_s']:.1f} s") for r in m["rows"] if "register_s" in r]
     if len(m["rows"]) > 1:
         rows.append(("matching solve, growth in pieces", f"P^{m['growth_exponent']:.2f}",
                      f"between {m['rows'][-2]['pieces']} and {m['rows'][-1]['pieces']} pieces"))

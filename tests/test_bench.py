@@ -47,7 +47,8 @@ def test_bench_quick_writes_valid_json(tmp_path):
     m = doc["matching"]
     assert [r["pieces"] for r in m["rows"]] == [2, 3] and [r["pairs"] for r in m["rows"]] == [1, 3]
     for r in m["rows"]:
-        for key in ("s_per_object", "pair_hypotheses_s", "global_solve_s", "compile_s", "gflop"):
+        for key in ("s_per_object", "pair_hypotheses_s", "global_solve_s", "compile_s", "gflop", "register_s",
+                    "register_compile_s"):
             assert math.isfinite(r[key]) and r[key] > 0, key
         assert 1 <= r["placed"] <= r["pieces"] and 0 <= r["within_0.05"] <= r["pieces"]
         assert 0 <= r["touching_pairs"] <= r["pairs"]
@@ -57,7 +58,8 @@ def test_bench_quick_writes_valid_json(tmp_path):
     from jax_assembly.bench import format_report
     alone = format_report({"machine": doc["machine"], "matching": m})
     assert "matching solve, 2 pieces" in res.stdout and "matching solve, 3 pieces" in alone
-    assert "train step" not in alone and alone.count("\n") == 2
+    assert "registration on contact points, 3 pieces" in alone
+    assert "train step" not in alone and alone.count("\n") == 4
 
 
 def test_bench_rejects_an_unknown_key():
