@@ -277,14 +277,26 @@ def test_shipped_fracture_model_is_better_than_chance_on_held_out_samples():
     assert m["rmse_t"] < (1 - FRACTURE_TRANS_MARGIN) * base["centre"]["rmse_t"], (m, base)
 
 
+def _anchored_pa(s, R, t, anchor=None):
+    """PA* of the poses ``(R, t)`` on the stored samples ``s`` (the largest part moved to its pose in
+    ``s["rot"], s["trans"]`` with the whole prediction, the others scored; ``anchor``: that part,
+    by default the largest)."""
+    from jax_assembly import metrics
+    pts, mask = s["points"], s["mask"]
+    anchor = metrics.anchor_index(pts, mask) if anchor is None else anchor
+    Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
+    ok = np.asarray(metrics.part_correct(pts, Ra, ta, s["rot"], s["trans"]))
+    scored = np.asarray(mask).copy()
+    scored[np.arange(len(scored)), np.asarray(anchor)] = False
+    return float(ok[scored].mean())
+
+
 def test_shipped_contact_model_assembles_parts_relative_to_each_other():
     """``mating_contact`` on its 28 stored test-split samples: in its shipped config (the contact
     refinement with its search) the smaller part lands right relative to the largest (anchored
     PA*) clearly more often than from the same network's own poses, and the network itself is as
     far from chance as ``mating``. (Test split: PA* 55.3 % against 34.5 %.)"""
     import dataclasses
-
-    from jax_assembly import metrics
     poses = []
     s, m, base = _score_shipped("mating_contact", poses=poses)
     chance_gd = min(base["identity"]["gd"], base["random"]["gd"])
@@ -293,16 +305,7 @@ def test_shipped_contact_model_assembles_parts_relative_to_each_other():
     assert config.model.refine_iters > 0 and config.model.refine_starts > 1
     plain = dataclasses.replace(config, model=dataclasses.replace(config.model, refine_iters=0))
     pts, mask = s["points"], s["mask"]
-    anchor = metrics.anchor_index(pts, mask)
-
-    def anchored_pa(R, t):
-        Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
-        ok = np.asarray(metrics.part_correct(pts, Ra, ta, s["rot"], s["trans"]))
-        scored = np.asarray(mask).copy()
-        scored[np.arange(len(scored)), np.asarray(anchor)] = False
-        return float(ok[scored].mean())
-
-    refined, own = anchored_pa(*poses[0]), anchored_pa(*ja.assemble(params, pts, mask, plain))
+    refined, own = _anchored_pa(s, *poses[0]), _anchored_pa(s, *ja.assemble(params, pts, mask, plain))
     assert refined >= own + 0.1, (refined, own)
 
 
@@ -368,25 +371,14 @@ def test_shipped_register_model_places_pieces_relative_to_each_other():
     shapes = {i.rsplit("/", 1)[0] for i in s["sample_id"].tolist()}
     assert shapes <= test_shapes and not shapes & other_shapes, shapes
     pts, mask = s["points"], s["mask"]
-    anchor = metrics.anchor_index(pts, mask)
-
-    def anchored_pa(R, t):
-        Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
-        ok = np.asarray(metrics.part_correct(pts, Ra, ta, s["rot"], s["trans"]))
-        scored = np.asarray(mask).copy()
-        scored[np.arange(len(scored)), np.asarray(anchor)] = False
-        return float(ok[scored].mean())
-
     plain = dataclasses.replace(config, model=dataclasses.replace(config.model, refine_register=False,
                                                                   refine_overlap=0.0))
     R, t = ja.assemble(params, pts, mask, config)
     Rn, tn = ja.assemble(params, pts, mask, plain)
-    registered, own = anchored_pa(R, t), anchored_pa(Rn, tn)
+    registered, own = _anchored_pa(s, R, t), _anchored_pa(s, Rn, tn)
     assert registered >= own, (registered, own)
     # relative to the largest part, the registration moved most pieces away from the network's place
-    Ra, ta = metrics.anchored_poses(R, t, s["rot"], s["trans"], anchor)
+    anchor = metrics.anchor_index(pts, mask)
     Rb, tb = metrics.anchored_poses(Rn, tn, s["rot"], s["trans"], anchor)
-    moved = np.asarray(metrics.part_correct(pts, Ra, ta, np.asarray(Rb), np.asarray(tb))) < 0.5
-    scored = np.asarray(mask).copy()
-    scored[np.arange(len(scored)), np.asarray(anchor)] = False
-    assert moved[scored].mean() > 0.5, moved[scored].mean()
+    still = _anchored_pa(dict(s, rot=np.asarray(Rb), trans=np.asarray(tb)), R, t, anchor)
+    assert still < 0.5, still

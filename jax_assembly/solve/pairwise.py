@@ -182,10 +182,22 @@ def pair_hypotheses(points_PxNx3, mask_P, matches: Matches, key, hypotheses: int
                                         icp_iters, icp_fraction)
     if overlap > 0:
         outer = ~contact_points(matches._replace(weight=w), P, N)
-        score = score * jnp.maximum(0.0, 1.0 - overlap * _overlap_share(points_PxNx3, outer, iu, ju, R, t))
-        order = jnp.argsort(-score, axis=-1)
-        take = lambda x: jnp.take_along_axis(x, order.reshape(order.shape + (1,) * (x.ndim - 2)), axis=1)
-        R, t, score, inl = take(R), take(t), take(score), take(inl)
+        R, t, score, inl = with_overlap(points_PxNx3, outer, iu, ju, R, t, score, inl, overlap)
+    return pair_table(P, iu, ju, R, t, score, inl)
+
+
+def with_overlap(points_PxNx3, outer_PxN, iu, ju, R, t, score, inl, overlap):
+    """The pairs' ``[U, T]`` hypotheses with every score multiplied by ``max(0, 1 - overlap *
+    share)`` (:func:`_overlap_share` of the ``outer`` points) and re-sorted, best first."""
+    score = score * jnp.maximum(0.0, 1.0 - overlap * _overlap_share(points_PxNx3, outer_PxN, iu, ju, R, t))
+    order = jnp.argsort(-score, axis=-1)
+    take = lambda x: jnp.take_along_axis(x, order.reshape(order.shape + (1,) * (x.ndim - 2)), axis=1)
+    return take(R), take(t), take(score), take(inl)
+
+
+def pair_table(P, iu, ju, R, t, score, inl) -> Hypotheses:
+    """:class:`Hypotheses` from the hypotheses of the pairs ``(iu, ju)`` (``i < j``; ``[U, T, ...]``),
+    their inverses for ``(j, i)`` (:func:`symmetric_hypotheses`); pairs not listed score 0."""
     full = lambda x: jnp.zeros((P, P) + x.shape[1:], x.dtype).at[iu, ju].set(x)
     return symmetric_hypotheses(full(R), full(t), full(score), full(inl))
 

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import geometry as g
-from .pairwise import TOL, Hypotheses, _apply, _overlap_share, _probe_points, symmetric_hypotheses
+from .pairwise import TOL, Hypotheses, _apply, _probe_points, pair_table, with_overlap
 from .rigid import rigid_fit
 
 __all__ = ["FINE", "anchor_pairs", "candidate_frames", "register_pair", "contact_hypotheses"]
@@ -246,10 +246,5 @@ def contact_hypotheses(points_PxNx3, mask_P, contact_PxN, key, candidates: int =
     inl = inl * valid[:, None]
     score = inl
     if overlap > 0:
-        outer = w < 0.5
-        score = score * jnp.maximum(0.0, 1.0 - overlap * _overlap_share(points_PxNx3, outer, iu, ju, R, t))
-        order = jnp.argsort(-score, axis=-1)
-        take = lambda x: jnp.take_along_axis(x, order.reshape(order.shape + (1,) * (x.ndim - 2)), axis=1)
-        R, t, score, inl = take(R), take(t), take(score), take(inl)
-    full = lambda x: jnp.zeros((P, P) + x.shape[1:], x.dtype).at[iu, ju].set(x)
-    return symmetric_hypotheses(full(R), full(t), full(score), full(inl))
+        R, t, score, inl = with_overlap(points_PxNx3, w < 0.5, iu, ju, R, t, score, inl, overlap)
+    return pair_table(P, iu, ju, R, t, score, inl)

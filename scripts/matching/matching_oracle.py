@@ -132,12 +132,75 @@ def matcher_stats(pts, mask, R, t, m, out, touch, eps, min_touch, touch_threshol
     }
 
 
+class Tally:
+    """The solve's scores, summed over batches (see the module doc): PA* of the solve and of its
+    spanning tree, PA with the anchor given, pairwise success (best / any kept hypothesis), the
+    accepted pairs that do not touch, the pieces placed, PA* by piece count. ``add`` takes a
+    batch; ``summary`` gives the row's figures; ``line`` the progress line."""
+
+    def __init__(self, min_touch):
+        self.min_touch = min_touch
+        self.acc = {k: [] for k in ("pa_star", "pa_star_tree", "pa_anchor_given", "parts")}
+        self.pair_ok, self.pair_any, self.sizes, self.placed = [], [], [], []
+        self.false_acc = self.nonneigh = 0
+
+    @property
+    def samples(self):
+        return len(self.acc["parts"])
+
+    def add(self, pts, mask, R, t, sol, hyps, touch, num_parts):
+        acc = self.acc
+        met = metrics.object_metrics(pts, mask, sol.rot, sol.trans, R, t)
+        tree = metrics.object_metrics(pts, mask, sol.tree_rot, sol.tree_trans, R, t)
+        Ra, ta = metrics.anchored_poses(sol.rot, sol.trans, R, t, sol.anchor)
+        given = metrics.object_metrics(pts, mask, Ra, ta, R, t)
+        acc["pa_star"] += list(np.asarray(met["pa_anchored"]))
+        acc["pa_star_tree"] += list(np.asarray(tree["pa_anchored"]))
+        acc["pa_anchor_given"] += list(np.asarray(given["pa"]))
+        acc["parts"] += list(np.asarray(num_parts).astype(int))
+        maskn = np.asarray(mask)
+        accepted = np.asarray(sol.accepted)
+        P = maskn.shape[1]
+        for s in range(maskn.shape[0]):
+            ok = np.asarray(_pair_correct(pts[s], R[s], t[s], hyps.rot[s], hyps.trans[s]))   # P x P x T
+            upper = np.triu(np.ones((P, P), bool), 1) & maskn[s][:, None] & maskn[s][None, :]
+            neigh = upper & (touch[s] >= self.min_touch)
+            good = np.asarray(hyps.score[s]) > 0
+            self.pair_ok += list(ok[..., 0][neigh] & good[..., 0][neigh])
+            self.pair_any += list(np.any(ok & good, -1)[neigh])
+            self.sizes += list(touch[s][neigh])
+            non = upper & (touch[s] == 0)
+            self.nonneigh += int(non.sum())
+            self.false_acc += int((accepted[s] & non).sum())
+            self.placed.append(float(np.asarray(sol.placed[s])[maskn[s]].mean()))
+
+    def line(self):
+        return (f"PA* {100 * np.mean(self.acc['pa_star']):.1f} % (tree {100 * np.mean(self.acc['pa_star_tree']):.1f} %), "
+                f"pairs {100 * np.mean(self.pair_ok):.1f} / {100 * np.mean(self.pair_any):.1f} %")
+
+    def summary(self):
+        acc = self.acc
+        parts = np.asarray(acc["parts"])
+        by = {}
+        for name, sel in (("2-3", parts <= 3), ("4-5", (parts >= 4) & (parts <= 5)), ("6-8", parts >= 6)):
+            if sel.any():
+                by[name] = {"samples": int(sel.sum()), "pa_star": float(np.mean(np.asarray(acc["pa_star"])[sel]))}
+        return {
+            "samples": int(len(parts)),
+            "pa_star": float(np.mean(acc["pa_star"])), "pa_star_tree": float(np.mean(acc["pa_star_tree"])),
+            "pa_anchor_given": float(np.mean(acc["pa_anchor_given"])),
+            "pair_success": float(np.mean(self.pair_ok)), "pair_success_any": float(np.mean(self.pair_any)),
+            "neighbour_pairs": int(len(self.pair_ok)), "median_interface": float(np.median(self.sizes)),
+            "non_touching_pairs": self.nonneigh, "non_touching_accepted": self.false_acc,
+            "placed": float(np.mean(self.placed)), "by_pieces": by,
+        }
+
+
 def run_row(ds, n, args, count, outliers, spurious):
     kw = dict(hypotheses=args.hypotheses, tol=args.tol, keep=args.keep, overlap=args.overlap, icp_iters=args.icp,
               min_score=args.min_score, solve_iters=args.solve_iters, final_icp=args.final_icp,
               cycles=not args.no_cycles)
-    acc = {k: [] for k in ("pa_star", "pa_star_tree", "pa_anchor_given", "parts")}
-    pair_ok, pair_any, sizes, false_acc, nonneigh, placed = [], [], [], 0, 0, []
+    tally = Tally(args.min_touch)
     seconds, compile_s = 0.0, 0.0
     learned, match_s, match_compile_s = {}, 0.0, 0.0
     key = jax.random.PRNGKey(args.seed)
@@ -177,38 +240,11 @@ def run_row(ds, n, args, count, outliers, spurious):
             jax.block_until_ready(sol.rot)
             dt = time.perf_counter() - t0
         seconds += dt
-        met = metrics.object_metrics(pts, mask, sol.rot, sol.trans, R, t)
-        tree = metrics.object_metrics(pts, mask, sol.tree_rot, sol.tree_trans, R, t)
-        Ra, ta = metrics.anchored_poses(sol.rot, sol.trans, R, t, sol.anchor)
-        given = metrics.object_metrics(pts, mask, Ra, ta, R, t)
-        acc["pa_star"] += list(np.asarray(met["pa_anchored"]))
-        acc["pa_star_tree"] += list(np.asarray(tree["pa_anchored"]))
-        acc["pa_anchor_given"] += list(np.asarray(given["pa"]))
-        acc["parts"] += list(np.asarray(b["num_parts"]).astype(int))
-        maskn = np.asarray(mask)
-        accepted = np.asarray(sol.accepted)
-        for s in range(len(idx)):
-            ok = np.asarray(_pair_correct(pts[s], R[s], t[s], hyps.rot[s], hyps.trans[s]))   # P x P x T
-            P = maskn.shape[1]
-            upper = np.triu(np.ones((P, P), bool), 1) & maskn[s][:, None] & maskn[s][None, :]
-            neigh = upper & (touch[s] >= args.min_touch)
-            good = np.asarray(hyps.score[s]) > 0
-            pair_ok += list(ok[..., 0][neigh] & good[..., 0][neigh])
-            pair_any += list(np.any(ok & good, -1)[neigh])
-            sizes += list(touch[s][neigh])
-            non = upper & (touch[s] == 0)
-            nonneigh += int(non.sum())
-            false_acc += int((accepted[s] & non).sum())
-            placed.append(float(np.asarray(sol.placed[s])[maskn[s]].mean()))
-        print(f"  {lo + len(idx)} samples: PA* {100 * np.mean(acc['pa_star']):.1f} % (tree "
-              f"{100 * np.mean(acc['pa_star_tree']):.1f} %), pairs {100 * np.mean(pair_ok):.1f} %", flush=True)
-    parts = np.asarray(acc["parts"])
-    by = {}
-    for name, sel in (("2-3", parts <= 3), ("4-5", (parts >= 4) & (parts <= 5)), ("6-8", parts >= 6)):
-        if sel.any():
-            by[name] = {"samples": int(sel.sum()), "pa_star": float(np.mean(np.asarray(acc["pa_star"])[sel]))}
+        tally.add(pts, mask, R, t, sol, hyps, touch, b["num_parts"])
+        print(f"  {lo + len(idx)} samples: {tally.line()}", flush=True)
     extra = {}
     if args.matcher:
+        parts = tally.samples
         L = learned
         rpp = np.asarray(L["right_per_neighbour_pair"])
         extra = {"matcher": {
@@ -227,18 +263,9 @@ def run_row(ds, n, args, count, outliers, spurious):
             "candidate_contact_share": L["cand_contact"] / max(L["cand"], 1),
             "candidates_with_partner_neighbour": L["rows_with_partner"] / max(L["rows_neighbour"], 1),
             "contact_share": L["contact_points"] / max(L["points"], 1),
-            "seconds_per_sample": match_s / len(parts), "compile_seconds": match_compile_s}}
-    return {
-        **extra,
-        "count": count, "outliers": outliers, "spurious": spurious, "samples": int(len(parts)),
-        "pa_star": float(np.mean(acc["pa_star"])), "pa_star_tree": float(np.mean(acc["pa_star_tree"])),
-        "pa_anchor_given": float(np.mean(acc["pa_anchor_given"])),
-        "pair_success": float(np.mean(pair_ok)), "pair_success_any": float(np.mean(pair_any)),
-        "neighbour_pairs": int(len(pair_ok)), "median_interface": float(np.median(sizes)),
-        "non_touching_pairs": nonneigh, "non_touching_accepted": false_acc,
-        "placed": float(np.mean(placed)), "by_pieces": by,
-        "seconds_per_sample": seconds / len(parts), "compile_seconds": compile_s,
-    }
+            "seconds_per_sample": match_s / parts, "compile_seconds": match_compile_s}}
+    return {**extra, "count": count, "outliers": outliers, "spurious": spurious, **tally.summary(),
+            "seconds_per_sample": seconds / tally.samples, "compile_seconds": compile_s}
 
 
 def table(paths):

@@ -28,8 +28,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import open_benchmark_split, write_json  # noqa: E402  (scripts/common.py)
-from matching_oracle import _pair_correct, _true  # noqa: E402
-from jax_assembly import metrics, solve
+from matching_oracle import Tally, _true  # noqa: E402
+from jax_assembly import solve
 from jax_assembly.solve import register
 
 
@@ -64,8 +64,7 @@ def contact_weights(kind, pts, mask, truth):
 
 
 def run_row(ds, n, args, opts):
-    acc = {k: [] for k in ("pa_star", "pa_star_tree", "pa_anchor_given", "parts")}
-    pair_ok, pair_any, false_acc, nonneigh, placed = [], [], 0, 0, []
+    tally = Tally(args.min_touch)
     seconds, compile_s = 0.0, 0.0
     fn = _pipeline(tuple(sorted(opts.items())), args.min_score, args.solve_iters, not args.no_cycles)
     key = jax.random.PRNGKey(args.seed)
@@ -88,45 +87,10 @@ def run_row(ds, n, args, opts):
             jax.block_until_ready(sol.rot)
             dt = time.perf_counter() - t0
         seconds += dt
-        met = metrics.object_metrics(pts, mask, sol.rot, sol.trans, R, t)
-        tree = metrics.object_metrics(pts, mask, sol.tree_rot, sol.tree_trans, R, t)
-        Ra, ta = metrics.anchored_poses(sol.rot, sol.trans, R, t, sol.anchor)
-        given = metrics.object_metrics(pts, mask, Ra, ta, R, t)
-        acc["pa_star"] += list(np.asarray(met["pa_anchored"]))
-        acc["pa_star_tree"] += list(np.asarray(tree["pa_anchored"]))
-        acc["pa_anchor_given"] += list(np.asarray(given["pa"]))
-        acc["parts"] += list(np.asarray(b["num_parts"]).astype(int))
-        maskn = np.asarray(mask)
-        accepted = np.asarray(sol.accepted)
-        for s in range(len(idx)):
-            ok = np.asarray(_pair_correct(pts[s], R[s], t[s], hyps.rot[s], hyps.trans[s]))
-            P = maskn.shape[1]
-            upper = np.triu(np.ones((P, P), bool), 1) & maskn[s][:, None] & maskn[s][None, :]
-            neigh = upper & (touch[s] >= args.min_touch)
-            good = np.asarray(hyps.score[s]) > 0
-            pair_ok += list(ok[..., 0][neigh] & good[..., 0][neigh])
-            pair_any += list(np.any(ok & good, -1)[neigh])
-            non = upper & (touch[s] == 0)
-            nonneigh += int(non.sum())
-            false_acc += int((accepted[s] & non).sum())
-            placed.append(float(np.asarray(sol.placed[s])[maskn[s]].mean()))
-        print(f"  {lo + len(idx)} samples: PA* {100 * np.mean(acc['pa_star']):.1f} % (tree "
-              f"{100 * np.mean(acc['pa_star_tree']):.1f} %), pairs {100 * np.mean(pair_ok):.1f} / "
-              f"{100 * np.mean(pair_any):.1f} %, {dt / len(idx):.2f} s/sample", flush=True)
-    parts = np.asarray(acc["parts"])
-    by = {}
-    for name, sel in (("2-3", parts <= 3), ("4-5", (parts >= 4) & (parts <= 5)), ("6-8", parts >= 6)):
-        if sel.any():
-            by[name] = {"samples": int(sel.sum()), "pa_star": float(np.mean(np.asarray(acc["pa_star"])[sel]))}
-    return {
-        **opts, "contact": args.contact, "samples": int(len(parts)),
-        "pa_star": float(np.mean(acc["pa_star"])), "pa_star_tree": float(np.mean(acc["pa_star_tree"])),
-        "pa_anchor_given": float(np.mean(acc["pa_anchor_given"])),
-        "pair_success": float(np.mean(pair_ok)), "pair_success_any": float(np.mean(pair_any)),
-        "neighbour_pairs": int(len(pair_ok)), "non_touching_pairs": nonneigh, "non_touching_accepted": false_acc,
-        "placed": float(np.mean(placed)), "by_pieces": by,
-        "seconds_per_sample": seconds / len(parts), "compile_seconds": compile_s,
-    }
+        tally.add(pts, mask, R, t, sol, hyps, touch, b["num_parts"])
+        print(f"  {lo + len(idx)} samples: {tally.line()}, {dt / len(idx):.2f} s/sample", flush=True)
+    return {**opts, "contact": args.contact, **tally.summary(), "seconds_per_sample": seconds / tally.samples,
+            "compile_seconds": compile_s}
 
 
 def table(paths):
