@@ -312,6 +312,25 @@ def matcher_table(paths):
     return "\n".join(lines)
 
 
+def add_split_args(p):
+    """The options that pick the samples (``--preset``, ``--root``, ``--split``, ``--limit``,
+    ``--every``, ``--start``, ``--batch``); :func:`open_samples` reads them."""
+    p.add_argument("--preset", default="fracture")
+    p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--limit", type=int, default=24, help="this many samples (0: the whole split)")
+    p.add_argument("--every", type=int, default=1, help="take every k-th sample of the split")
+    p.add_argument("--start", type=int, default=0, help="the first sample")
+    p.add_argument("--batch", type=int, default=8)
+
+
+def open_samples(args):
+    """``(dataset, n)``: the split :func:`add_split_args` names and how many of its samples to take."""
+    ds = open_benchmark_split(args.preset, args.root, args.split)
+    n = (len(ds) - args.start) // args.every
+    return ds, (min(args.limit, n) if args.limit else n)
+
+
 def main():
     if sys.argv[1:2] == ["--table"]:
         print(table(sys.argv[2:]))
@@ -320,13 +339,7 @@ def main():
         print(matcher_table(sys.argv[2:]))
         return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="fracture")
-    p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
-    p.add_argument("--split", default="val")
-    p.add_argument("--limit", type=int, default=24, help="this many samples (0: the whole split)")
-    p.add_argument("--every", type=int, default=1, help="take every k-th sample of the split")
-    p.add_argument("--start", type=int, default=0, help="the first sample")
-    p.add_argument("--batch", type=int, default=8)
+    add_split_args(p)
     p.add_argument("--eps", type=float, default=solve.EPS, help="radius of a true match")
     p.add_argument("--counts", type=int, nargs="+", default=[0], help="matches kept per ordered pair (0: all)")
     p.add_argument("--outliers", type=float, nargs="+", default=[0.0], help="fractions of matches made random")
@@ -351,9 +364,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out")
     args = p.parse_args()
-    ds = open_benchmark_split(args.preset, args.root, args.split)
-    n = (len(ds) - args.start) // args.every
-    n = min(args.limit, n) if args.limit else n
+    ds, n = open_samples(args)
     rows = []
     for count in args.counts:
         for outliers in args.outliers:

@@ -27,8 +27,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import open_benchmark_split, write_json  # noqa: E402  (scripts/common.py)
-from matching_oracle import Tally, _true  # noqa: E402
+from common import write_json  # noqa: E402  (scripts/common.py)
+from matching_oracle import Tally, _true, add_split_args, open_samples  # noqa: E402
 from jax_assembly import solve
 from jax_assembly.solve import register
 
@@ -114,13 +114,7 @@ def main():
         print(table(sys.argv[2:]))
         return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="fracture")
-    p.add_argument("--root", default="", help="the benchmark's folder (default: the preset's)")
-    p.add_argument("--split", default="val")
-    p.add_argument("--limit", type=int, default=24, help="this many samples (0: the whole split)")
-    p.add_argument("--every", type=int, default=1, help="take every k-th sample of the split")
-    p.add_argument("--start", type=int, default=0, help="the first sample")
-    p.add_argument("--batch", type=int, default=8)
+    add_split_args(p)
     p.add_argument("--eps", type=float, default=solve.EPS, help="radius of a true contact")
     p.add_argument("--contact", default="true", help="'true' (the ground truth) or a checkpoint with a contact head")
     p.add_argument("--candidates", type=int, nargs="+", default=[64])
@@ -142,9 +136,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out")
     args = p.parse_args()
-    ds = open_benchmark_split(args.preset, args.root, args.split)
-    n = (len(ds) - args.start) // args.every
-    n = min(args.limit, n) if args.limit else n
+    ds, n = open_samples(args)
     rows = []
     for K in args.candidates:
         for A in args.anchors:
