@@ -146,14 +146,19 @@ def test_console_scripts_are_installed_and_point_at_the_cli():
                             "jax-assembly-make-data", "jax-assembly-bench"}
     for e in scripts.values():
         assert callable(e.load())
-    res = subprocess.run(["jax-assembly-make-data", "--help"], capture_output=True, text=True, timeout=120)
+    # the interpreter's own scripts folder first: a venv's python run without activating the venv
+    # has its scripts there and not on PATH
+    exe = os.path.join(os.path.dirname(sys.executable), "jax-assembly-make-data")
+    res = subprocess.run([exe if os.path.isfile(exe) else "jax-assembly-make-data", "--help"],
+                         capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "--task" in res.stdout
 
 
 def test_config_by_name_from_the_installed_script_outside_the_repository(tmp_path):
     import shutil
-    exe = shutil.which("jax-assembly-train") or os.path.join(os.path.dirname(sys.executable), "jax-assembly-train")
-    if not os.path.isfile(exe):
+    exe = os.path.join(os.path.dirname(sys.executable), "jax-assembly-train")
+    exe = exe if os.path.isfile(exe) else shutil.which("jax-assembly-train")
+    if not exe:
         pytest.skip("console scripts not installed")
     proc = subprocess.run([exe, "--config", "mating", "--set", "train.steps=12", "--print-config"], cwd=tmp_path,
                           capture_output=True, text=True, timeout=120)

@@ -170,8 +170,8 @@ def _check(name, what, params, config, pts, mask, seed, final=slice(None)):
 def test_shipped_weights_are_equivariant_on_the_stored_samples(shipped):
     name, params, config, s = shipped
     # mating_object's greedy assembly costs about a second per sample, run twice: its final poses
-    # on one stored sample of each category (every other one) instead of both
-    final = slice(None, None, 2) if config.model.refine_greedy else slice(None)
+    # on every fourth stored sample (7 of the 28, 7 categories) instead of all
+    final = slice(None, None, 4) if config.model.refine_greedy else slice(None)
     gap, rot = _check(name, "stored samples", params, config, s["points"], s["mask"], seed=0, final=final)
     assert (gap < 0.05).sum() >= 3, "the stored samples hold parts with nearly equal eigenvalues"
 
@@ -194,7 +194,8 @@ def _squeeze_to_gap(pts_Nx3, gap):
 def test_shipped_weights_are_equivariant_where_the_pca_frame_is_fragile(shipped):
     """4 stored samples with every part squeezed so that two eigenvalues of its covariance
     differ by 1e-2 of the largest, and the same 4 at 3e-3: the same contract, with the
-    tolerance that the frame's conditioning allows."""
+    tolerance that the frame's conditioning allows (a greedy assembly's final poses on 2 of
+    the 4 at each gap)."""
     name, params, config, s = shipped
     targets = np.repeat([1e-2, 3e-3], 4)
     pts = np.concatenate([s["points"][:4]] * 2)
@@ -203,7 +204,9 @@ def test_shipped_weights_are_equivariant_where_the_pca_frame_is_fragile(shipped)
         pts[b, p] = _squeeze_to_gap(pts[b, p], targets[b])
     chex.assert_trees_all_close(_relative_gap(pts)[mask], np.broadcast_to(targets[:, None], mask.shape)[mask],
                                 rtol=1e-3)
-    _check(name, "gaps 1e-2 and 3e-3", params, config, pts, mask, seed=1)
+    # the greedy assembly's final poses (see above) on the first 2 samples at each gap
+    final = np.isin(np.arange(8) % 4, [0, 1]) if config.model.refine_greedy else slice(None)
+    _check(name, "gaps 1e-2 and 3e-3", params, config, pts, mask, seed=1, final=final)
 
 
 def test_the_frame_free_baseline_breaks_the_contract():

@@ -387,7 +387,9 @@ def test_unmatched_weight_scales_the_slot_rows():
     partner alone, at 2 it adds twice the slot rows' mean."""
     batch = [jnp.stack(a) for a in zip(_cells(3, 0), _cells(3, 1))]
     params = _params()
-    parts = {w: mm.matcher_loss(params, *batch, dataclasses.replace(CFG, w_unmatched=w))[1] for w in (0.0, 1.0, 2.0)}
+    # jitted (the config static): eager, the three losses cost ten times the compile
+    loss = jax.jit(mm.matcher_loss, static_argnums=5)
+    parts = {w: loss(params, *batch, dataclasses.replace(CFG, w_unmatched=w))[1] for w in (0.0, 1.0, 2.0)}
     np.testing.assert_allclose(parts[0.0]["match"], parts[0.0]["match_pos"], rtol=1e-6)
     neg = float(parts[1.0]["match"] - parts[1.0]["match_pos"])
     assert neg > 0

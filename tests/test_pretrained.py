@@ -355,11 +355,13 @@ def test_shipped_object_model_poses_whole_objects_and_keeps_the_contact_stage():
 def test_shipped_register_model_places_pieces_relative_to_each_other():
     """``fracture_register``: the shipped ``fracture`` network with a contact head, every pair of
     pieces registered on the predicted contact points and the pieces placed along the exclusive
-    tree (``model.refine_register``). On its stored test-split samples (one per category, held out)
+    tree (``model.refine_register``). On the first 4 of its stored test-split samples (Bottle,
+    Bowl, Box, Bracket: 3-5 pieces, held out; the registration of all 14 costs four times as long)
     pieces land right relative to the largest one (PA*) at least as often as from the same
     network's own poses, and the registration, not the network, places most of them. (Test split:
-    PA* 5.06 % against the network's 2.00 %, the README's table; on these 14 samples 1 of the 49
-    scored pieces against 0: too few to assert a margin, which the test split measures.)"""
+    PA* 5.06 % against the network's 2.00 %, the README's table; on these 4 samples 1 of the 10
+    scored pieces against 0, on all 14 also 1 of 49 against 0: too few to assert a margin, which
+    the test split measures.)"""
     import dataclasses
 
     from jax_assembly import metrics
@@ -370,6 +372,9 @@ def test_shipped_register_model_places_pieces_relative_to_each_other():
     test_shapes, other_shapes = _split_shapes(config.data)
     shapes = {i.rsplit("/", 1)[0] for i in s["sample_id"].tolist()}
     assert shapes <= test_shapes and not shapes & other_shapes, shapes
+    s = {k: v[:4] for k, v in s.items()}
+    assert s["mask"][:, 5:].sum() == 0
+    s.update({k: s[k][:, :5] for k in ("points", "mask", "rot", "trans")})  # 5 part slots hold them
     pts, mask = s["points"], s["mask"]
     plain = dataclasses.replace(config, model=dataclasses.replace(config.model, refine_register=False,
                                                                   refine_overlap=0.0))
