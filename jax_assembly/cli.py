@@ -235,7 +235,7 @@ def assemble_main(argv=None):
     if (args.fragments is None) == (args.example is None):
         p.error("give a folder of fragments or --example NAME[:I], not both")
     from .fragments import (AssemblyInputError, assemble_fragments, load_fragment_set, more_parts_hint,
-                            small_fragment_warnings, write_outputs)
+                            small_fragment_warnings, unplaced_warnings, write_outputs)
     if args.example:
         try:
             args.fragments, name = write_example(args.example, args.out)
@@ -259,11 +259,14 @@ def assemble_main(argv=None):
     except FileNotFoundError as e:
         _die(str(e))
     try:
-        R, t, _ = assemble_fragments(params, config, fset, seed=args.seed)
+        R, t, _, pieces = assemble_fragments(params, config, fset, seed=args.seed)
     except AssemblyInputError as e:
         _die(str(e))
+    for msg in unplaced_warnings(pieces or {}):
+        _warn(msg)
     out = args.out or os.path.normpath(args.fragments).rstrip(os.sep) + "_assembled"
-    paths = write_outputs(out, fset, R, t, checkpoint_name=f"{name} ({config.name})", render=not args.no_picture)
+    paths = write_outputs(out, fset, R, t, checkpoint_name=f"{name} ({config.name})", render=not args.no_picture,
+                          pieces=pieces)
     print(f"assembled {len(fset.fragments)} fragments with checkpoint {name!r}:")
     for k, v in paths.items():
         print(f"  {k}: {v}")

@@ -129,7 +129,7 @@ def unplaced(pieces: dict) -> list:
 def unplaced_warnings(pieces: dict) -> list:
     """One message per fragment that :func:`unplaced` names: the rest are assembled without it."""
     return [f"fragment {name} was not placed: it matched no other fragment (the rest are assembled; its score, "
-            f"{pieces[name]['score']:g}, is in poses.json)" for name in unplaced(pieces)]
+            f"{pieces[name]['score']:g}, is in poses.json; it keeps the network's own pose)" for name in unplaced(pieces)]
 
 
 class AssemblyInputError(ValueError):
@@ -178,10 +178,13 @@ def load_fragment_set(folder) -> FragmentSet:
 
 
 def assemble_fragments(params, config, fset: FragmentSet, seed: int = 0):
-    """Poses in input units: ``(R [P, 3, 3], t [P, 3])`` (float64), plus the sampled
-    normalised input points ``[P, N, 3]`` the model saw."""
+    """Poses in input units: ``(R [P, 3, 3], t [P, 3])`` (float64), the sampled normalised input
+    points ``[P, N, 3]`` the model saw, and the fragments' :func:`piece_scores` where the model's
+    solve reports them (:func:`jax_assembly.model.assemble_placement`; ``None`` for a model whose
+    solve places every part)."""
     import jax_assembly as ja
     from .data import sample_fragment
+    from .model import assemble_placement
 
     max_parts = config.data.max_parts
     P = len(fset.fragments)
@@ -194,12 +197,17 @@ def assemble_fragments(params, config, fset: FragmentSet, seed: int = 0):
     for i, f in enumerate(fset.fragments):
         pts[i] = (sample_fragment(f, n, rng) - fset.center) / fset.scale
     mask = np.arange(max_parts) < P
-    R, t = ja.assemble(params, pts, mask, config)
+    if config.model.refine_register:   # the registration says which fragments it placed
+        R, t, placed, score = assemble_placement(params, pts, mask, config)
+        pieces = piece_scores(fset.names, np.asarray(placed)[:P], np.asarray(score)[:P])
+    else:
+        R, t = ja.assemble(params, pts, mask, config)
+        pieces = None
     R = np.asarray(R, np.float64)[:P]
     t = np.asarray(t, np.float64)[:P]
     # normalised: y_n = R x_n + t with x_n = (x - c) / s; in input units y = s y_n + c
     t_in = fset.scale * t + fset.center - np.einsum("pij,j->pi", R, fset.center)
-    return R, t_in, pts[:P]
+    return R, t_in, pts[:P], pieces
 
 
 def _posed(frag, R, t):

@@ -171,8 +171,8 @@ def test_poses_are_in_input_units(tmp_path, ckpt):
     params, config = ja.load_checkpoint(ckpt)
     _write_fragments(str(tmp_path / "m"), scale=1.0)
     _write_fragments(str(tmp_path / "mm"), scale=1000.0)
-    R1, t1, _ = assemble_fragments(params, config, load_fragment_set(str(tmp_path / "m")))
-    R2, t2, _ = assemble_fragments(params, config, load_fragment_set(str(tmp_path / "mm")))
+    R1, t1, _, _ = assemble_fragments(params, config, load_fragment_set(str(tmp_path / "m")))
+    R2, t2, _, _ = assemble_fragments(params, config, load_fragment_set(str(tmp_path / "mm")))
     np.testing.assert_allclose(R2, R1, atol=1e-4)
     np.testing.assert_allclose(t2, 1000.0 * t1, rtol=1e-4, atol=1e-2)
 
@@ -188,7 +188,7 @@ def test_assembly_does_not_depend_on_how_far_apart_the_fragments_lie(tmp_path, c
         folder = str(tmp_path / f"spread{spread:g}")
         _write_fragments(folder, spread=spread)
         fset = load_fragment_set(folder)
-        R, t, _ = assemble_fragments(params, config, fset)
+        R, t, _, _ = assemble_fragments(params, config, fset)
         sets.append(fset)
         out.append([f.verts @ R[i].T + t[i] for i, f in enumerate(fset.fragments)])
     assert sets[1].scale == pytest.approx(sets[0].scale, rel=1e-6)  # files store ~8 digits
@@ -367,6 +367,35 @@ def test_per_piece_scores_go_into_poses_json_and_an_unplaced_piece_is_named(tmp_
     assert [doc["poses"][n]["placed"] for n in names] == [True, False, True]
     assert [doc["poses"][n]["score"] for n in names] == [12.5, 0.0, 12.5] and doc["unplaced"] == [names[1]]
     assert unplaced_warnings(pieces) == [f"fragment {names[1]} was not placed: it matched no other fragment (the "
-                                         f"rest are assembled; its score, 0, is in poses.json)"]
+                                         f"rest are assembled; its score, 0, is in poses.json; it keeps the network's own pose)"]
     doc = json.load(open(write_outputs(str(tmp_path / "o2"), fset, R, t, render=False)["poses"]))
     assert "unplaced" not in doc and set(doc["poses"][names[0]]) == {"R", "t"}
+
+
+def test_bin_assemble_reports_the_registration_placement_in_poses_json(tmp_path, capsys):
+    """A checkpoint whose solve registers the parts on their contact points
+    (``model.refine_register``): poses.json gets every fragment's ``placed`` and ``score`` and the
+    list ``unplaced``, and every fragment it names was warned about on stderr."""
+    import dataclasses
+
+    from conftest import tiny_config
+    model = ja.ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, corr=False, rot_head="vn_svd",
+                           head_trans="vector", vn_head_channels=(8, 4), head_hidden=16, recon=False, adv=False,
+                           te=False, contact_head=True, contact_mlp=8, refine_register=True, refine_overlap=2.0)
+    cfg = dataclasses.replace(tiny_config(), model=model, data=ja.DataConfig(num_points=32, max_parts=3))
+    params = ja.init_params(jax.random.PRNGKey(0), cfg)
+    path = str(tmp_path / "reg")
+    save_params(path, params, cfg)
+    frag = str(tmp_path / "f")
+    names = _write_fragments(frag)
+    out = str(tmp_path / "o")
+    assemble_main([frag, "--checkpoint", path, "--out", out, "--no-picture"])
+    err = capsys.readouterr().err
+    doc = json.load(open(os.path.join(out, "poses.json")))
+    assert sorted(doc["poses"]) == sorted(names)
+    for n in names:
+        assert isinstance(doc["poses"][n]["placed"], bool) and np.isfinite(doc["poses"][n]["score"])
+    assert doc["unplaced"] == [n for n in names if not doc["poses"][n]["placed"]]
+    assert len(doc["unplaced"]) < len(names)       # the anchor is always placed
+    for n in doc["unplaced"]:
+        assert f"fragment {n} was not placed" in err

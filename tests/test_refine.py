@@ -308,3 +308,58 @@ def test_consensus_moves_the_refined_assembly_rigidly_towards_the_network():
     assert bool(jnp.all(gap(Rc, tc) <= gap(Ra, ta) + 1e-7))
     assert float(jnp.mean(gap(Rc, tc))) < 0.8 * float(jnp.mean(gap(Ra, ta)))
     assert float(jnp.max(jnp.abs(Rc - Ra))) > 1e-3   # the anchor moved too
+
+
+REGISTER = dataclasses.replace(CFG, contact_mlp=8, refine_iters=0, refine_consensus=False, refine_register=True,
+                               refine_overlap=2.0)
+
+
+def test_registration_names_the_part_it_could_not_place():
+    """``register_parts`` by hand: three parts of one bar, the third with contact probabilities of
+    about zero (no point of it can touch another). The tree reaches the anchor's neighbour but not
+    that part: it is reported unplaced with score 0 and keeps the poses it came with; the padded
+    slot is neither placed nor scored."""
+    from jax_assembly.model import register_parts
+    b = bar_samples(1, P=3, N=40, seed=5, min_parts=3)
+    pts = jnp.concatenate([jnp.asarray(b["points"]), jnp.zeros((1, 1, 40, 3))], 1)         # a padded 4th slot
+    mask = jnp.array([[True, True, True, False]])
+    R0 = jnp.asarray(np.stack([Rotation.random(4, random_state=1).as_matrix()]), jnp.float32)
+    t0 = jax.random.normal(jax.random.PRNGKey(2), (1, 4, 3))
+    logits = jnp.full((1, 4, 40), 4.0).at[0, 2].set(-30.0)
+    R, t, placed, score = jax.jit(lambda *a: register_parts(*a, REGISTER))(pts, mask, R0, t0, logits)
+    anchor = int(metrics.anchor_index(pts, mask)[0])
+    assert anchor != 2 and placed.dtype == bool
+    np.testing.assert_array_equal(np.asarray(placed[0]), [True, True, False, False])
+    assert float(score[0, 2]) == 0.0 and float(score[0, 3]) == 0.0 and float(score[0, anchor]) > 0.0
+    np.testing.assert_array_equal(np.asarray(R[0, 2]), np.asarray(R0[0, 2]))
+    np.testing.assert_array_equal(np.asarray(t[0, 2]), np.asarray(t0[0, 2]))
+
+
+def test_assemble_placement_is_assemble_with_what_the_solve_placed():
+    """``assemble_placement`` hands on what ``forward`` computes: the final poses, ``placed`` and
+    ``placement_score``; the anchor is among the placed parts, padded slots never are, a part left
+    unplaced keeps the network's pose, and the same parts are placed when every part is moved by
+    its own uniformly random rotation."""
+    from jax_assembly.model import assemble_placement
+    params = ja.init_params(jax.random.PRNGKey(0), REGISTER)
+    params["gen"]["encoder"]["contact"]["b"] = params["gen"]["encoder"]["contact"]["b"] + 2.0
+    b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
+    pts = jnp.concatenate([jnp.asarray(b["points"]), jnp.zeros((2, 1, 40, 3))], 1)
+    mask = jnp.concatenate([jnp.asarray(b["mask"]), jnp.zeros((2, 1), bool)], 1)
+    R, t, placed, score = assemble_placement(params, pts, mask, REGISTER)
+    fwd = jax.jit(lambda x, m: forward(params, x, m, REGISTER))
+    out = fwd(pts, mask)
+    # the same computation, compiled with and without the library's CPU options: float32 roundings
+    for a, k in ((R, "rot"), (t, "trans"), (score, "placement_score")):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(out[k]), atol=1e-4, rtol=1e-4)
+    np.testing.assert_array_equal(np.asarray(placed), np.asarray(out["placed"]))
+    anchor = np.asarray(metrics.anchor_index(pts, mask))
+    assert np.asarray(placed)[np.arange(2), anchor].all() and not np.asarray(placed)[:, 3].any()
+    left = ~np.asarray(placed) & np.asarray(mask)
+    np.testing.assert_allclose(np.asarray(out["rot"])[left], np.asarray(out["rot_net"])[left], atol=1e-5)
+    moved = pts
+    for i in range(2):
+        for p in range(3):
+            Q = g.random_rotation(jax.random.PRNGKey(70 + 3 * i + p))
+            moved = moved.at[i, p].set(moved[i, p] @ Q.T)
+    np.testing.assert_array_equal(np.asarray(fwd(moved, mask)["placed"]), np.asarray(placed))

@@ -270,3 +270,37 @@ def test_geometry_contact_trains_and_scores_a_tiny_root(tmp_path):
     assert row["parts"] == 2 * 4 * 2                          # 2 draws x 4 samples x 2 parts
     for key in ("contact_found", "top_precision", "contact_share"):
         assert 0.0 <= row[key] <= 1.0, (key, row)
+
+
+def test_register_oracle_removes_or_adds_one_piece():
+    """``register_oracle.py --piece``: ``drop`` masks one piece (never the largest) of every sample
+    of 3 or more and scores the rest; ``extra`` puts one piece of the next sample, its points and
+    poses, into a free slot, which the solve sees and the scores do not."""
+    import importlib.util
+
+    import numpy as np
+    sys.path.insert(0, str(ROOT / "tests"))
+    from conftest import bar_samples
+    from jax_assembly import metrics
+    spec = importlib.util.spec_from_file_location("register_oracle", SCRIPTS / "matching" / "register_oracle.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    b = bar_samples(6, P=4, N=16, seed=0, min_parts=2)
+    n = b["mask"].sum(1)
+    assert set(n) >= {2, 4} and 3 in n
+    largest = np.asarray(metrics.anchor_index(b["points"], b["mask"]))
+    pts, mask, R, t, scored, extra = mod.change_pieces(b, "drop", np.random.default_rng(0))
+    np.testing.assert_array_equal(mask.sum(1), np.where(n >= 3, n - 1, n))
+    np.testing.assert_array_equal(scored, mask)
+    assert mask[np.arange(6), largest].all() and (extra == -1).all() and (mask <= b["mask"]).all()
+    np.testing.assert_array_equal(pts, b["points"])
+    pts, mask, R, t, scored, extra = mod.change_pieces(b, "extra", np.random.default_rng(0))
+    np.testing.assert_array_equal(scored, b["mask"])
+    for s in range(6):
+        if n[s] == 4:
+            assert extra[s] == -1 and (mask[s] == b["mask"][s]).all()
+            continue
+        j, src = extra[s], (s + 1) % 6
+        assert j == n[s] and mask[s, j] and not scored[s, j]
+        k = [k for k in range(4) if b["mask"][src, k] and np.array_equal(pts[s, j], b["points"][src, k])]
+        assert len(k) == 1 and np.array_equal(R[s, j], b["rot"][src, k[0]]) and np.array_equal(t[s, j], b["trans"][src, k[0]])

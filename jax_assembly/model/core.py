@@ -30,7 +30,7 @@ from ..solve.icp import refine_poses
 from .norm_state import encode_parts_batch_norm, init_stats, uses_batch_norm
 
 __all__ = ["model_config", "object_stage_config", "init_params", "forward", "centre_parts", "encode", "pose", "solve", "moves_network_poses",
-           "solve_settings", "register_parts", "object_pose", "assemble", "decode", "encode_whole", "discriminate", "count_params",
+           "solve_settings", "register_parts", "object_pose", "assemble", "assemble_placement", "decode", "encode_whole", "discriminate", "count_params",
            "validate_inputs"]
 
 _TE_FRAMES = ("input", "assembled")
@@ -279,7 +279,7 @@ def solve(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, config
     ``model.refine_register`` by :func:`register_parts` -> ``(rot, trans)``."""
     cfg = model_config(config)
     if cfg.refine_register:
-        return register_parts(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, cfg)
+        return register_parts(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, cfg)[:2]
     return refine_poses(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPxN, **solve_settings(config))
 
 
@@ -295,7 +295,10 @@ def register_parts(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPx
     exclusive spanning tree from the largest part; no joint refinement, which measured worse on
     these hypotheses: docs/research/matching.md). Its poses are relative to the largest part's
     input frame; the network's pose of that part places the whole assembly, and a part the tree
-    does not reach keeps the network's pose. The seed draws, the top-K candidates and the tree's
+    does not reach keeps the network's pose. Returns ``(rot [B, P, 3, 3], trans [B, P, 3], placed
+    [B, P], score [B, P])``: ``placed``, the parts the tree reached (the anchor included; a part
+    it did not reach matched no other well enough and kept the network's pose), ``score``, the
+    summed score of each part's accepted pairs (:class:`jax_assembly.solve.Assembly`). The seed draws, the top-K candidates and the tree's
     choices are discontinuities (fixed by :data:`REGISTER_SEED`); the pairs are drawn by the parts'
     slots, so permuting the parts can change an assembly (within the solve's discrete choices)."""
     from ..solve import assemble_contacts
@@ -312,7 +315,8 @@ def register_parts(parts_BxPxNx3, mask_BxP, R_BxPx3x3, trans_BxPx3, contact_BxPx
     t = jnp.einsum("bij,bpj->bpi", Ra, sol.trans) + ta[:, None]
     reached = (sol.parent >= 0) | (jnp.arange(P)[None] == sol.anchor[:, None])
     use = reached & mask
-    return (jnp.where(use[..., None, None], R, R_BxPx3x3), jnp.where(use[..., None], t, trans_BxPx3))
+    return (jnp.where(use[..., None, None], R, R_BxPx3x3), jnp.where(use[..., None], t, trans_BxPx3), use,
+            jnp.where(mask, sol.score, 0.0))
 
 
 def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=True, train=False):
@@ -343,7 +347,11 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
     out.update(pose(gen, out["F"], out["inv"], centroid, mask, cfg), centroid=centroid)
     if refine and (cfg.refine_iters or cfg.refine_register):
         out.update(rot_net=out["rot"], trans_net=out["trans"])
-        out["rot"], out["trans"] = solve(parts_BxPxNx3, mask, out["rot"], out["trans"], out["contact_logits"], cfg)
+        if cfg.refine_register:
+            out["rot"], out["trans"], out["placed"], out["placement_score"] = register_parts(
+                parts_BxPxNx3, mask, out["rot"], out["trans"], out["contact_logits"], cfg)
+        else:
+            out["rot"], out["trans"] = solve(parts_BxPxNx3, mask, out["rot"], out["trans"], out["contact_logits"], cfg)
     if refine and cfg.object_pose:
         out.update(rot_parts=out["rot"], trans_parts=out["trans"])
         out["rot"], out["trans"] = object_pose(gen["object"], parts_BxPxNx3, mask, out["rot"], out["trans"], cfg)
@@ -395,6 +403,29 @@ def _mask_poses(R, trans, mask):
 def _assemble_batched(params, parts, mask, config):
     out = forward(params, parts, mask, config)
     return out["rot"], out["trans"]
+
+
+@functools.partial(jit, static_argnames=("config",))
+def _placement_batched(params, parts, mask, config):
+    out = forward(params, parts, mask, config)
+    return out["rot"], out["trans"], out["placed"], out["placement_score"]
+
+
+def assemble_placement(params, parts, mask, config):
+    """:func:`assemble` with what the solve says about each part: ``(rot, trans, placed, score)``
+    (``placed`` ``[B, P]`` bool, ``score`` ``[B, P]``; unbatched inputs give unbatched outputs),
+    for a config whose solve reports them (``model.refine_register``: :func:`register_parts`);
+    ``placed`` and ``score`` are ``None`` for any other config (its solve places every part)."""
+    parts = jnp.asarray(parts, jnp.float32)
+    mask = jnp.asarray(mask, bool)
+    cfg = model_config(config)
+    if not cfg.refine_register:
+        R, t = assemble(params, parts, mask, config)
+        return R, t, None, None
+    validate_inputs(parts, mask, allow_unbatched=True)
+    if parts.ndim == 3:
+        return tuple(x[0] for x in _placement_batched(params, parts[None], mask[None], cfg))
+    return _placement_batched(params, parts, mask, cfg)
 
 
 def assemble(params, parts, mask, config):

@@ -12,6 +12,8 @@ after compilation):
 
     python -u scripts/matching/register_oracle.py --limit 24 --out docs/results/matching/register.val24.json
 
+``--piece drop`` removes one piece of every sample of 3 or more, ``--piece extra`` adds one piece of
+another sample (the solve sees it, the scores do not): the missing- and extra-piece rows.
 ``python scripts/matching/register_oracle.py --table FILE...`` prints results files as one table.
 """
 import argparse
@@ -29,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import write_json  # noqa: E402  (scripts/common.py)
 from matching_oracle import Tally, _true, add_split_args, open_samples  # noqa: E402
-from jax_assembly import solve
+from jax_assembly import metrics, solve
 from jax_assembly.solve import register
 
 
@@ -63,17 +65,45 @@ def contact_weights(kind, pts, mask, truth):
     return _head(kind)(pts, mask)
 
 
+def change_pieces(b, mode, rng):
+    """``--piece``: the batch ``b`` as the solve gets it and the pieces that are scored.
+    ``drop``: in every sample of 3 or more pieces one piece, drawn uniformly among all but the
+    largest (the anchor of PA*), is removed (its slot masked). ``extra``: every sample with a free
+    slot gets one piece of the next sample in the batch (drawn uniformly among its pieces) in that
+    slot; the solve sees it, the scores do not (it touches nothing: no true contact points).
+    Returns ``(points, mask, rot, trans, scored_mask, extra_slot)`` (``extra_slot`` -1: none)."""
+    pts, mask, R, t = (np.array(b[k]) for k in ("points", "mask", "rot", "trans"))
+    B, P = mask.shape
+    scored, extra = mask.copy(), np.full(B, -1)
+    largest = np.asarray(metrics.anchor_index(pts, mask))
+    for s in range(B):
+        real = np.flatnonzero(mask[s])
+        if mode == "drop" and len(real) >= 3:
+            others = real[real != largest[s]]
+            k = rng.choice(others)
+            mask[s, k] = scored[s, k] = False
+        elif mode == "extra" and len(real) < P and B > 1:
+            src = (s + 1) % B
+            k = rng.choice(np.flatnonzero(b["mask"][src]))
+            j = len(real)
+            pts[s, j], R[s, j], t[s, j], mask[s, j] = b["points"][src, k], b["rot"][src, k], b["trans"][src, k], True
+            extra[s] = j
+    return pts, mask, R, t, scored, extra
+
+
 def run_row(ds, n, args, opts):
     tally = Tally(args.min_touch)
     seconds, compile_s = 0.0, 0.0
     fn = _pipeline(tuple(sorted(opts.items())), args.min_score, args.solve_iters, not args.no_cycles)
     key = jax.random.PRNGKey(args.seed)
+    rng = np.random.default_rng(args.seed)
+    extra_placed = []
     for bi, lo in enumerate(range(0, n, args.batch)):
         idx = args.start + np.arange(lo, min(n, lo + args.batch)) * args.every
         b = ds.batch(idx)
-        pts, mask, R, t = (jnp.asarray(b[k]) for k in ("points", "mask", "rot", "trans"))
+        pts, mask, R, t, scored, extra = (jnp.asarray(x) for x in change_pieces(b, args.piece, rng))
         kb = jax.random.fold_in(key, bi)
-        truth = _true(args.eps, 0)(pts, mask, R, t, jax.random.split(kb, len(idx)))
+        truth = _true(args.eps, 0)(pts, scored, R, t, jax.random.split(kb, len(idx)))
         touch = np.asarray(jnp.sum(truth.weight, -1) + jnp.swapaxes(jnp.sum(truth.weight, -1), 1, 2))
         c = contact_weights(args.contact, pts, mask, truth)
         t0 = time.perf_counter()
@@ -87,14 +117,25 @@ def run_row(ds, n, args, opts):
             jax.block_until_ready(sol.rot)
             dt = time.perf_counter() - t0
         seconds += dt
-        tally.add(pts, mask, R, t, sol, hyps, touch, b["num_parts"])
+        tally.add(pts, scored, R, t, sol, hyps, touch, b["num_parts"])
+        extra_placed += [bool(np.asarray(sol.placed)[s, j]) for s, j in enumerate(np.asarray(extra)) if j >= 0]
         print(f"  {lo + len(idx)} samples: {tally.line()}, {dt / len(idx):.2f} s/sample", flush=True)
-    return {**opts, "contact": args.contact, **tally.summary(), "seconds_per_sample": seconds / tally.samples,
-            "compile_seconds": compile_s}
+    out = {**opts, "contact": args.contact, "piece": args.piece, **tally.summary(),
+           "seconds_per_sample": seconds / tally.samples, "compile_seconds": compile_s}
+    if args.piece == "extra":   # how often the solve joined the foreign piece to the anchor's tree
+        out.update(extra_pieces=len(extra_placed), extra_placed=float(np.mean(extra_placed)) if extra_placed else 0.0)
+    return out
+
+
+def _pieces(r):
+    piece = r.get("piece", "all")
+    if piece == "extra":
+        return f"one added (placed in {r['extra_placed'] * 100:.0f} % of {r['extra_pieces']})"
+    return {"all": "all", "drop": "one removed"}[piece]
 
 
 def table(paths):
-    head = ("| contact points | candidates | seeds (anchors x 2 x turns) | ICP rounds | dense finish | overlap | exclusive walls | pairs right (best / any kept) % "
+    head = ("| contact points | pieces | candidates | seeds (anchors x 2 x turns) | ICP rounds | dense finish | overlap | exclusive walls | pairs right (best / any kept) % "
             "| non-touching pairs accepted | PA* % | PA* of the tree alone % | PA, anchor given % | s / sample |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for path in paths:
@@ -102,7 +143,7 @@ def table(paths):
             doc = json.load(f)
         for r in doc["rows"]:
             lines.append(
-                f"| {r['contact']} | {r['candidates']} | {r['anchors']} x 2 x {r['turns']} = {2 * r['anchors'] * r['turns']} "
+                f"| {r['contact']} | {_pieces(r)} | {r['candidates']} | {r['anchors']} x 2 x {r['turns']} = {2 * r['anchors'] * r['turns']} "
                 f"| {r['iters']} | {r.get('finish', 0) or '-'} | {r['overlap']} | {r.get('exclusive', 0) or '-'} | {100 * r['pair_success']:.1f} / {100 * r['pair_success_any']:.1f} "
                 f"| {r['non_touching_accepted']} of {r['non_touching_pairs']} | **{100 * r['pa_star']:.1f}** "
                 f"| {100 * r['pa_star_tree']:.1f} | {100 * r['pa_anchor_given']:.1f} | {r['seconds_per_sample']:.2f} |")
@@ -134,6 +175,9 @@ def main():
     p.add_argument("--no-cycles", action="store_true")
     p.add_argument("--min-touch", type=int, default=6)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--piece", choices=("all", "drop", "extra"), default="all",
+                   help="every piece (default); one piece of each sample of 3 or more removed; or one piece of "
+                        "another sample added (scored without it)")
     p.add_argument("--out")
     args = p.parse_args()
     ds, n = open_samples(args)
