@@ -97,7 +97,7 @@ def run_row(ds, n, args, opts):
     fn = _pipeline(tuple(sorted(opts.items())), args.min_score, args.solve_iters, not args.no_cycles)
     key = jax.random.PRNGKey(args.seed)
     rng = np.random.default_rng(args.seed)
-    extra_placed = []
+    extra_placed, best_real, best_extra = [], [], []
     for bi, lo in enumerate(range(0, n, args.batch)):
         idx = args.start + np.arange(lo, min(n, lo + args.batch)) * args.every
         b = ds.batch(idx)
@@ -119,11 +119,24 @@ def run_row(ds, n, args, opts):
         seconds += dt
         tally.add(pts, scored, R, t, sol, hyps, touch, b["num_parts"])
         extra_placed += [bool(np.asarray(sol.placed)[s, j]) for s, j in enumerate(np.asarray(extra)) if j >= 0]
+        best = np.max(np.asarray(hyps.score), axis=(2, 3))          # a piece's best hypothesis with any other
+        for s, j in enumerate(np.asarray(extra)):
+            real = np.flatnonzero(np.asarray(scored[s]))
+            best_real += list(best[s, real])
+            if j >= 0:
+                best_extra.append(float(best[s, j]))
         print(f"  {lo + len(idx)} samples: {tally.line()}, {dt / len(idx):.2f} s/sample", flush=True)
     out = {**opts, "contact": args.contact, "piece": args.piece, **tally.summary(),
            "seconds_per_sample": seconds / tally.samples, "compile_seconds": compile_s}
     if args.piece == "extra":   # how often the solve joined the foreign piece to the anchor's tree
         out.update(extra_pieces=len(extra_placed), extra_placed=float(np.mean(extra_placed)) if extra_placed else 0.0)
+        # can a piece's best pair score tell the foreign piece from the object's own? (the AUC: the
+        # chance that a foreign piece scores below a piece of the object; 0.5 is no signal)
+        r, e = np.asarray(best_real), np.asarray(best_extra)
+        if len(e):
+            out.update(best_score_real=np.quantile(r, [0.1, 0.5, 0.9]).tolist(),
+                       best_score_extra=np.quantile(e, [0.1, 0.5, 0.9]).tolist(),
+                       extra_below_real_auc=float(np.mean(e[:, None] < r[None]) + 0.5 * np.mean(e[:, None] == r[None])))
     return out
 
 
