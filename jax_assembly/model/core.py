@@ -330,7 +330,8 @@ def forward(params, parts_BxPxNx3, mask_BxP, config, whole_BxNx3=None, refine=Tr
 
     With ``model.refine_iters`` (and ``refine``, which training turns off) the geometric solve
     finishes the poses (:func:`solve`); the network's own poses are then also returned as
-    ``rot_net`` / ``trans_net``. With ``model.object_pose`` (and ``refine``) the assembly is
+    ``rot_net`` / ``trans_net``; with ``model.refine_register`` also ``placed`` ``[B, P]`` and
+    ``placement_score`` ``[B, P]`` (:func:`register_parts`). With ``model.object_pose`` (and ``refine``) the assembly is
     then moved as one by the object stage (:func:`object_pose`); the poses before it are
     ``rot_parts`` / ``trans_parts``.
 
