@@ -182,7 +182,6 @@ def assemble_fragments(params, config, fset: FragmentSet, seed: int = 0):
     points ``[P, N, 3]`` the model saw, and the fragments' :func:`piece_scores` where the model's
     solve reports them (:func:`jax_assembly.model.assemble_placement`; ``None`` for a model whose
     solve places every part)."""
-    import jax_assembly as ja
     from .data import sample_fragment
     from .model import assemble_placement
 
@@ -197,12 +196,8 @@ def assemble_fragments(params, config, fset: FragmentSet, seed: int = 0):
     for i, f in enumerate(fset.fragments):
         pts[i] = (sample_fragment(f, n, rng) - fset.center) / fset.scale
     mask = np.arange(max_parts) < P
-    if config.model.refine_register:   # the registration says which fragments it placed
-        R, t, placed, score = assemble_placement(params, pts, mask, config)
-        pieces = piece_scores(fset.names, np.asarray(placed)[:P], np.asarray(score)[:P])
-    else:
-        R, t = ja.assemble(params, pts, mask, config)
-        pieces = None
+    R, t, placed, score = assemble_placement(params, pts, mask, config)
+    pieces = None if placed is None else piece_scores(fset.names, np.asarray(placed)[:P], np.asarray(score)[:P])
     R = np.asarray(R, np.float64)[:P]
     t = np.asarray(t, np.float64)[:P]
     # normalised: y_n = R x_n + t with x_n = (x - c) / s; in input units y = s y_n + c

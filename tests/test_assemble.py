@@ -91,7 +91,7 @@ def _slab_surface_distance(p, x0, x1):
 
 
 def _oracle(truth, fset, G, g):
-    """A stand-in for ``ja.assemble`` that returns the true poses of the normalised points
+    """A stand-in for ``ja.assemble`` (the poses of ``model.assemble_placement``) that returns the true poses of the normalised points
     (the assembled box moved as a whole by ``(G, g)``, input units): for a file whose points
     are ``v = (Q x + o) s0``, the pose ``x_in -> G (Q^T x_in - s0 Q^T o) + g`` in input
     units, expressed for normalised points ``(v - c) / s``."""
@@ -130,7 +130,8 @@ def test_assemble_puts_a_known_object_back_together_in_input_units(tmp_path, ckp
     fset = load_fragment_set(frag)
     G = Rotation.from_rotvec([0.3, -1.2, 0.5]).as_matrix()
     g = np.array([0.7, -0.2, 0.4]) * units
-    monkeypatch.setattr(ja, "assemble", _oracle(truth, fset, G, g))
+    oracle = _oracle(truth, fset, G, g)   # the model's poses, and no placement (as for a model without one)
+    monkeypatch.setattr("jax_assembly.model.assemble_placement", lambda *a: (*oracle(*a), None, None))
     assemble_main([frag, "--checkpoint", ckpt, "--out", out, "--no-picture"])
     doc = json.load(open(os.path.join(out, "poses.json")))
     assert sorted(doc["poses"]) == sorted(names) and doc["units"] == "input"

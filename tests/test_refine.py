@@ -189,9 +189,20 @@ CFG = ModelConfig(encoder="fa", k=6, feat_dim=8, fa_channels=8, fa_width=16, cor
                   contact_head=True, refine_iters=4, refine_fraction=1.0, refine_consensus=True)
 
 
+# the registration on contact points (model.refine_register) instead of the ICP
+REGISTER_SETTINGS = dict(contact_mlp=8, refine_iters=0, refine_consensus=False, refine_register=True, refine_overlap=2.0)
+REGISTER = dataclasses.replace(CFG, **REGISTER_SETTINGS)
+
+
+def _lift_contact(params):
+    """The registration reads probabilities: the untrained head's lifted above one half."""
+    params["gen"]["encoder"]["contact"]["b"] = params["gen"]["encoder"]["contact"]["b"] + 2.0
+    return params
+
+
 @pytest.mark.parametrize("starts,greedy,extra", [
     (0, False, {}), (6, False, {}), (6, True, {}), (6, True, dict(contact_mlp=8, refine_overlap=1.0)),
-    (0, False, dict(contact_mlp=8, refine_iters=0, refine_consensus=False, refine_register=True, refine_overlap=2.0))],
+    (0, False, REGISTER_SETTINGS)],
     ids=["icp", "search", "greedy", "greedy-mlp-overlap", "register"])
 def test_refined_assembly_keeps_the_contract(starts, greedy, extra):
     """Every part moved by its own uniformly random rotation and shift: the refined assembly is
@@ -201,8 +212,8 @@ def test_refined_assembly_keeps_the_contract(starts, greedy, extra):
     contact points (``model.refine_register``)."""
     cfg = dataclasses.replace(CFG, refine_starts=starts, refine_greedy=greedy, **extra)
     params = ja.init_params(jax.random.PRNGKey(0), cfg)
-    if cfg.refine_register:   # the registration reads probabilities: lift the untrained head's above one half
-        params["gen"]["encoder"]["contact"]["b"] = params["gen"]["encoder"]["contact"]["b"] + 2.0
+    if cfg.refine_register:
+        params = _lift_contact(params)
     fwd = jax.jit(lambda pts, m: forward(params, pts, m, cfg))
     b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
     pts, mask = jnp.asarray(b["points"]), jnp.asarray(b["mask"])
@@ -310,9 +321,6 @@ def test_consensus_moves_the_refined_assembly_rigidly_towards_the_network():
     assert float(jnp.max(jnp.abs(Rc - Ra))) > 1e-3   # the anchor moved too
 
 
-REGISTER = dataclasses.replace(CFG, contact_mlp=8, refine_iters=0, refine_consensus=False, refine_register=True,
-                               refine_overlap=2.0)
-
 
 def test_registration_names_the_part_it_could_not_place():
     """``register_parts`` by hand: three parts of one bar, the third with contact probabilities of
@@ -341,8 +349,7 @@ def test_assemble_placement_is_assemble_with_what_the_solve_placed():
     unplaced keeps the network's pose, and the same parts are placed when every part is moved by
     its own uniformly random rotation."""
     from jax_assembly.model import assemble_placement
-    params = ja.init_params(jax.random.PRNGKey(0), REGISTER)
-    params["gen"]["encoder"]["contact"]["b"] = params["gen"]["encoder"]["contact"]["b"] + 2.0
+    params = _lift_contact(ja.init_params(jax.random.PRNGKey(0), REGISTER))
     b = bar_samples(2, P=3, N=40, seed=5, min_parts=3)
     pts = jnp.concatenate([jnp.asarray(b["points"]), jnp.zeros((2, 1, 40, 3))], 1)
     mask = jnp.concatenate([jnp.asarray(b["mask"]), jnp.zeros((2, 1), bool)], 1)
