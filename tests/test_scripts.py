@@ -304,3 +304,41 @@ def test_register_oracle_removes_or_adds_one_piece():
         assert j == n[s] and mask[s, j] and not scored[s, j]
         k = [k for k in range(4) if b["mask"][src, k] and np.array_equal(pts[s, j], b["points"][src, k])]
         assert len(k) == 1 and np.array_equal(R[s, j], b["rot"][src, k[0]]) and np.array_equal(t[s, j], b["trans"][src, k[0]])
+
+
+def test_geometry_contact_cross_head_is_invariant_and_ignores_padding():
+    """``geometry_contact.py --cross``: the head whose points attend to the other parts' descriptors
+    is invariant to an independent Haar-random rotation and a shift of every part, permuting the
+    parts permutes its logits, a padded slot's points change nothing, and its blocks do change the
+    logits of a part that has a valid neighbour (against the same descriptors without them)."""
+    import importlib.util
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+    from jax_assembly.model import matcher as mm
+    spec = importlib.util.spec_from_file_location("geometry_contact", SCRIPTS / "shapes" / "geometry_contact.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg = mm.MatcherConfig(k=6, channels=4, width=8, dim=8, descriptor="fa")
+    params = {k: v for k, v in mm.matcher_init(jax.random.PRNGKey(0), cfg).items()
+              if k in {"encoder", "proj", "proj_ln", "saliency"}}
+    plain = params
+    params = dict(params, xattn=[mm._attn_init(k, cfg.dim) for k in jax.random.split(jax.random.PRNGKey(1), 2)])
+    rng = np.random.default_rng(0)
+    axes = np.array([[1.0, 0.6, 0.3], [0.9, 0.5, 0.2], [0.3, 0.6, 1.0], [0.2, 1.0, 0.5]])   # well-defined PCA frames
+    pts = (rng.normal(size=(4, 32, 3)) * axes[:, None]).astype(np.float32)
+    mask = np.array([True, True, True, False])
+    f = jax.jit(lambda p, m: mod._sample_logits(params, p, m, cfg, 2))
+    base = np.asarray(f(pts, mask))
+    R = Rotation.random(4, random_state=1).as_matrix().astype(np.float32)
+    moved = np.einsum("pij,pnj->pni", R, pts) + rng.normal(size=(4, 1, 3)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(f(moved, mask))[:3], base[:3], atol=2e-3, rtol=2e-3)
+    perm = np.array([2, 0, 1, 3])
+    np.testing.assert_allclose(np.asarray(f(pts[perm], mask[perm]))[:3], base[perm][:3], atol=1e-4, rtol=1e-4)
+    padded = pts.copy()
+    padded[3] = rng.normal(size=(32, 3)) * 5.0
+    np.testing.assert_allclose(np.asarray(f(padded, mask))[:3], base[:3], atol=1e-5)
+    alone = np.asarray(jax.jit(lambda p, m: mod._sample_logits(plain, p, m, cfg, 2))(pts, mask))
+    assert np.max(np.abs(alone[:3] - base[:3])) > 1e-3

@@ -6,7 +6,8 @@ oracle (``solve.global_solve``: cycle support, spanning tree, joint refinement).
 weights are the true contact points (``--contact true``: the points of a piece within ``--eps`` of
 another piece in the assembled frame, all of a piece's interfaces together, the information the
 greedy assembly's oracle had) or a shipped contact head's probabilities (``--contact
-mating_contact``). Rows report what ``matching_oracle.py``'s do (pairwise success, non-touching
+mating_contact``) or a head trained by ``scripts/shapes/geometry_contact.py --save`` (a ``.npz``;
+with ``--cross`` its stride is ``--head-stride``). Rows report what ``matching_oracle.py``'s do (pairwise success, non-touching
 pairs accepted, PA* of the solve and of its tree, PA with the anchor given, seconds per sample
 after compilation):
 
@@ -59,9 +60,25 @@ def _head(name):
     return jax.jit(lambda p, m: jax.nn.sigmoid(forward(params, p, m, cfg.model, refine=False)["contact_logits"]))
 
 
-def contact_weights(kind, pts, mask, truth):
+@functools.lru_cache(maxsize=None)
+def _geometry_head(path, stride):
+    import importlib.util
+
+    from jax_assembly.model import matcher as mm
+    spec = importlib.util.spec_from_file_location(
+        "geometry_contact", os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "shapes",
+                                         "geometry_contact.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    params, cfg = mm.load_params(path)
+    return jax.jit(lambda p, m: jax.nn.sigmoid(mod._logits(params, p, m, cfg, stride)))
+
+
+def contact_weights(kind, pts, mask, truth, stride=4):
     if kind == "true":
         return (jnp.sum(truth.weight, 2) > 0).astype(pts.dtype)                          # B x P x N
+    if kind.endswith(".npz"):
+        return _geometry_head(kind, stride)(pts, mask)
     return _head(kind)(pts, mask)
 
 
@@ -105,7 +122,7 @@ def run_row(ds, n, args, opts):
         kb = jax.random.fold_in(key, bi)
         truth = _true(args.eps, 0)(pts, scored, R, t, jax.random.split(kb, len(idx)))
         touch = np.asarray(jnp.sum(truth.weight, -1) + jnp.swapaxes(jnp.sum(truth.weight, -1), 1, 2))
-        c = contact_weights(args.contact, pts, mask, truth)
+        c = contact_weights(args.contact, pts, mask, truth, args.head_stride)
         t0 = time.perf_counter()
         sol, hyps = fn(pts, mask, c, jax.random.fold_in(kb, 7))
         jax.block_until_ready(sol.rot)
@@ -170,7 +187,9 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_split_args(p)
     p.add_argument("--eps", type=float, default=solve.EPS, help="radius of a true contact")
-    p.add_argument("--contact", default="true", help="'true' (the ground truth) or a checkpoint with a contact head")
+    p.add_argument("--contact", default="true", help="'true' (the ground truth), a checkpoint with a contact head, or a "
+                                                    "geometry_contact.py head (.npz)")
+    p.add_argument("--head-stride", type=int, default=4, help="the --cross-stride a .npz head was trained with")
     p.add_argument("--candidates", type=int, nargs="+", default=[64])
     p.add_argument("--anchors", type=int, nargs="+", default=[16])
     p.add_argument("--turns", type=int, default=8)

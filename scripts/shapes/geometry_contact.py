@@ -5,7 +5,11 @@ frame-averaged point network, the point-pair features of ``matcher.local_geometr
 its saliency head, trained by binary cross-entropy against the true contact points
 (``losses.contact_labels``, radius 0.04) of a mating (or fracture) root's train split, nothing else
 in the loss. Each part sees only itself, so what it learns is what a fracture surface looks like
-from the part alone.
+from the part alone; with ``--cross L`` every point's descriptor then attends, in ``L`` residual
+blocks, to the descriptors of the *other* valid parts of its sample (every ``--cross-stride``-th
+point of each; the keys are the descriptors before the blocks), so that a point can learn whether
+some other part carries a surface that meets it. The descriptors are pose-invariant, so the head
+stays invariant to every part's pose.
 
 It is scored as ``scripts/together/contact_transfer.py`` scores the shipped contact heads: per
 part, the share of the true contact points among its top ``--fraction`` of points by logit
@@ -43,12 +47,42 @@ def _labels(batch, radius):
     return pts, mask, losses.contact_labels(gt, mask, radius)
 
 
-def _logits(params, pts_BxPxNx3, cfg):
-    return jax.vmap(jax.vmap(lambda p: mm.point_descriptors(params, p, cfg)[1]))(pts_BxPxNx3)
+def _cross_block(p, x_QxD, y_MxD, allowed_QxM):
+    """``x`` updated by one masked attention over ``y`` (the matcher's residual block form)."""
+    d = x_QxD.shape[-1]
+    q, k, v = x_QxD @ p["q"]["w"], y_MxD @ p["k"]["w"], y_MxD @ p["v"]["w"]
+    s = jnp.where(allowed_QxM, q @ k.T / np.sqrt(d), -1e9)
+    a = jax.nn.softmax(s, -1) * jnp.any(allowed_QxM, -1, keepdims=True)
+    h = jnp.concatenate([x_QxD, a @ v], -1)
+    h = jax.nn.leaky_relu(mm._layer_norm(h @ p["m1"]["w"] + p["m1"]["b"], p["ln"]), 0.2)
+    return x_QxD + h @ p["m2"]["w"] + p["m2"]["b"]
 
 
-def _loss(params, pts, mask, labels, cfg):
-    logit = _logits(params, pts, cfg)
+def _sample_logits(params, pts_PxNx3, mask_P, cfg, stride):
+    """The contact logits ``[P, N]`` of one sample: without ``params["xattn"]`` each part's own
+    saliency; with it, the descriptors attend to the other valid parts' before the saliency."""
+    desc, sal = jax.vmap(lambda p: mm.point_descriptors(params, p, cfg))(pts_PxNx3)
+    blocks = params.get("xattn", [])
+    if not blocks:
+        return sal
+    P, N, D = desc.shape
+    keys = desc[:, ::stride]
+    M = keys.shape[1]
+    owner_q, owner_k = jnp.repeat(jnp.arange(P), N), jnp.repeat(jnp.arange(P), M)
+    allowed = mask_P.astype(bool)[owner_k][None, :] & (owner_q[:, None] != owner_k[None, :])
+    x, y = desc.reshape(P * N, D), keys.reshape(P * M, D)
+    for blk in blocks:
+        x = _cross_block(blk, x, y, allowed)
+    out = mm._dense(x, params["saliency"]["w"])[:, 0] + params["saliency"]["b"][0]
+    return out.reshape(P, N)
+
+
+def _logits(params, pts_BxPxNx3, mask_BxP, cfg, stride=4):
+    return jax.vmap(lambda p, m: _sample_logits(params, p, m, cfg, stride))(pts_BxPxNx3, mask_BxP)
+
+
+def _loss(params, pts, mask, labels, cfg, stride):
+    logit = _logits(params, pts, mask, cfg, stride)
     y = labels.astype(logit.dtype)
     bce = jnp.maximum(logit, 0.0) - logit * y + jnp.log1p(jnp.exp(-jnp.abs(logit)))
     m = mask.astype(logit.dtype)[..., None]
@@ -57,12 +91,12 @@ def _loss(params, pts, mask, labels, cfg):
 
 def score(logits_fn, params, ds, fraction, radius, chunk=16):
     """``(found, precision, share)`` per valid part of ``ds`` (one draw, epoch 0); ``logits_fn``:
-    the jitted ``(params, pts_BxPxNx3) -> logits_BxPxN``, shared by every split and draw."""
+    the jitted ``(params, pts_BxPxNx3, mask_BxP) -> logits_BxPxN``, shared by every split and draw."""
     found, prec, share = [], [], []
     for i in range(0, len(ds), chunk):
         batch = ds.batch(np.arange(i, min(i + chunk, len(ds))), epoch=0)
         pts, mask, labels = _labels(batch, radius)
-        logit, labels, m = np.asarray(logits_fn(params, pts)), np.asarray(labels), np.asarray(mask, bool)
+        logit, labels, m = np.asarray(logits_fn(params, pts, mask)), np.asarray(labels), np.asarray(mask, bool)
         k = max(1, int(round(fraction * pts.shape[2])))
         top = np.argsort(-logit, axis=-1)[..., :k]
         hit = np.take_along_axis(labels, top, axis=-1).sum(-1)
@@ -85,6 +119,9 @@ def main():
     p.add_argument("--channels", type=int, default=16, help="the point network's edge widths (with --init-encoder: the encoder's)")
     p.add_argument("--width", type=int, default=64, help="the point features' width (with --init-encoder: the encoder's)")
     p.add_argument("--dim", type=int, default=32)
+    p.add_argument("--cross", type=int, default=0, help="attention blocks over the other parts' descriptors (0: each part alone)")
+    p.add_argument("--cross-stride", type=int, default=4, help="every this-many-th point of each other part is a key")
+    p.add_argument("--save", default="", help="write the trained head (matcher.save_params .npz) here")
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--steps", type=int, default=100000)
@@ -125,12 +162,16 @@ def main():
         params = mm.init_encoder_from(params, enc_params["gen"]["encoder"])
     keep = {"encoder", "ppf", "proj", "proj_ln", "saliency"}
     params = {k: v for k, v in params.items() if k in keep}
+    if args.cross:
+        params["xattn"] = [mm._attn_init(k, args.dim) for k in jax.random.split(jax.random.PRNGKey(args.seed + 1), args.cross)]
+        for blk in params["xattn"]:                         # each block starts near the identity
+            blk["m2"]["w"] = blk["m2"]["w"] * 0.1
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
     opt_state = opt.init(params)
 
     @jax.jit
     def step(params, opt_state, pts, mask, labels):
-        loss, grads = jax.value_and_grad(_loss)(params, pts, mask, labels, cfg)
+        loss, grads = jax.value_and_grad(_loss)(params, pts, mask, labels, cfg, args.cross_stride)
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
@@ -139,7 +180,7 @@ def main():
     label_fn = jax.jit(lambda pts, mask, rot, trans: losses.contact_labels(g.apply_pose(rot, trans, pts), mask, args.radius))
     doc = {"command": "python scripts/shapes/geometry_contact.py " + " ".join(sys.argv[1:]),
            "config": dataclasses.asdict(cfg), "train_samples": len(ds), "batch": args.batch, "lr": args.lr,
-           "init_encoder": args.init_encoder, "fraction": args.fraction, "radius": args.radius,
+           "init_encoder": args.init_encoder, "cross": args.cross, "cross_stride": args.cross_stride, "fraction": args.fraction, "radius": args.radius,
            "devices": str(jax.devices())}
     curve, window, times, t0, n = [], [], [], time.perf_counter(), 0
     for n, batch in enumerate(DatasetBatchSource(ds, args.batch).iterate(0), 1):
@@ -162,7 +203,9 @@ def main():
             break
     doc.update(steps=n, minutes=round((time.perf_counter() - t0) / 60, 2),
                median_step_seconds=round(float(np.median(times)), 4) if times else None, curve=curve, rows={})
-    logits_fn = jax.jit(lambda prm, pts: _logits(prm, pts, cfg))
+    if args.save:
+        mm.save_params(args.save, params, cfg)
+    logits_fn = jax.jit(lambda prm, pts, mask: _logits(prm, pts, mask, cfg, args.cross_stride))
     for root, subset, split, draws in evals:
         res = []
         for r in range(draws):
