@@ -342,3 +342,34 @@ def test_geometry_contact_cross_head_is_invariant_and_ignores_padding():
     np.testing.assert_allclose(np.asarray(f(padded, mask))[:3], base[:3], atol=1e-5)
     alone = np.asarray(jax.jit(lambda p, m: mod._sample_logits(plain, p, m, cfg, 2))(pts, mask))
     assert np.max(np.abs(alone[:3] - base[:3])) > 1e-3
+
+
+def test_register_oracle_reads_a_geometry_contact_head(tmp_path):
+    """``register_oracle.py --contact HEAD.npz``: the probabilities are the sigmoid of the saved
+    head's logits (its cross-attention blocks included, loaded back from the ``.npz``)."""
+    import importlib.util
+
+    import jax
+    import numpy as np
+    from jax_assembly.model import matcher as mm
+
+    def load(name, path):
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    gc = load("geometry_contact", SCRIPTS / "shapes" / "geometry_contact.py")
+    ro = load("register_oracle", SCRIPTS / "matching" / "register_oracle.py")
+    cfg = mm.MatcherConfig(k=6, channels=4, width=8, dim=8, descriptor="fa")
+    params = {k: v for k, v in mm.matcher_init(jax.random.PRNGKey(0), cfg).items()
+              if k in {"encoder", "proj", "proj_ln", "saliency"}}
+    params["xattn"] = [mm._attn_init(jax.random.PRNGKey(3), cfg.dim)]
+    path = str(tmp_path / "head.npz")
+    mm.save_params(path, params, cfg)
+    rng = np.random.default_rng(1)
+    pts = (rng.normal(size=(2, 3, 24, 3)) * np.array([1.0, 0.6, 0.3])).astype(np.float32)
+    mask = np.array([[True, True, False], [True, True, True]])
+    got = np.asarray(ro.contact_weights(path, pts, mask, None, stride=2))
+    want = np.asarray(jax.nn.sigmoid(gc._logits(params, pts, mask, cfg, 2)))
+    assert got.shape == (2, 3, 24)
+    np.testing.assert_allclose(got, want, atol=1e-6)
