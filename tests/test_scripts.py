@@ -314,7 +314,6 @@ def test_geometry_contact_cross_head_is_invariant_and_ignores_padding():
     import importlib.util
 
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from scipy.spatial.transform import Rotation
     from jax_assembly.model import matcher as mm
