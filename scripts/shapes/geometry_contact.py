@@ -47,6 +47,31 @@ def _labels(batch, radius):
     return pts, mask, losses.contact_labels(gt, mask, radius)
 
 
+def _dense_init(key, c_in, c_out, bias=True):
+    bound = 1.0 / np.sqrt(c_in)
+    kw, kb = jax.random.split(key)
+    p = {"w": jax.random.uniform(kw, (c_in, c_out), jnp.float32, -bound, bound)}
+    if bias:
+        p["b"] = jax.random.uniform(kb, (c_out,), jnp.float32, -bound, bound)
+    return p
+
+
+def cross_block_init(key, d):
+    """One attention block's parameters (width ``d``); its message MLP starts near zero, so the
+    block starts near the identity."""
+    ks = jax.random.split(key, 5)
+    p = {"q": _dense_init(ks[0], d, d, False), "k": _dense_init(ks[1], d, d, False), "v": _dense_init(ks[2], d, d, False),
+         "m1": _dense_init(ks[3], 2 * d, 2 * d), "ln": {"gamma": jnp.ones((2 * d,)), "beta": jnp.zeros((2 * d,))},
+         "m2": _dense_init(ks[4], 2 * d, d)}
+    p["m2"]["w"] = p["m2"]["w"] * 0.1
+    return p
+
+
+def _layer_norm(x, p, eps=1e-5):
+    mean, var = jnp.mean(x, -1, keepdims=True), jnp.var(x, -1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps) * p["gamma"] + p["beta"]
+
+
 def _cross_block(p, x_QxD, y_MxD, allowed_QxM):
     """``x`` updated by one masked attention over ``y`` (the matcher's residual block form)."""
     d = x_QxD.shape[-1]
@@ -54,7 +79,7 @@ def _cross_block(p, x_QxD, y_MxD, allowed_QxM):
     s = jnp.where(allowed_QxM, q @ k.T / np.sqrt(d), -1e9)
     a = jax.nn.softmax(s, -1) * jnp.any(allowed_QxM, -1, keepdims=True)
     h = jnp.concatenate([x_QxD, a @ v], -1)
-    h = jax.nn.leaky_relu(mm._layer_norm(h @ p["m1"]["w"] + p["m1"]["b"], p["ln"]), 0.2)
+    h = jax.nn.leaky_relu(_layer_norm(h @ p["m1"]["w"] + p["m1"]["b"], p["ln"]), 0.2)
     return x_QxD + h @ p["m2"]["w"] + p["m2"]["b"]
 
 
@@ -73,7 +98,7 @@ def _sample_logits(params, pts_PxNx3, mask_P, cfg, stride):
     x, y = desc.reshape(P * N, D), keys.reshape(P * M, D)
     for blk in blocks:
         x = _cross_block(blk, x, y, allowed)
-    out = mm._dense(x, params["saliency"]["w"])[:, 0] + params["saliency"]["b"][0]
+    out = x @ params["saliency"]["w"][:, 0] + params["saliency"]["b"][0]
     return out.reshape(P, N)
 
 
@@ -163,9 +188,7 @@ def main():
     keep = {"encoder", "ppf", "proj", "proj_ln", "saliency"}
     params = {k: v for k, v in params.items() if k in keep}
     if args.cross:
-        params["xattn"] = [mm._attn_init(k, args.dim) for k in jax.random.split(jax.random.PRNGKey(args.seed + 1), args.cross)]
-        for blk in params["xattn"]:                         # each block starts near the identity
-            blk["m2"]["w"] = blk["m2"]["w"] * 0.1
+        params["xattn"] = [cross_block_init(k, args.dim) for k in jax.random.split(jax.random.PRNGKey(args.seed + 1), args.cross)]
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
     opt_state = opt.init(params)
 
