@@ -324,7 +324,7 @@ def test_geometry_contact_cross_head_is_invariant_and_ignores_padding():
     params = {k: v for k, v in mm.matcher_init(jax.random.PRNGKey(0), cfg).items()
               if k in {"encoder", "proj", "proj_ln", "saliency"}}
     plain = params
-    params = dict(params, xattn=[mod.cross_block_init(k, cfg.dim) for k in jax.random.split(jax.random.PRNGKey(1), 2)])
+    params = dict(params, xattn=mod.cross_blocks_init(jax.random.PRNGKey(1), cfg, 2))
     rng = np.random.default_rng(0)
     axes = np.array([[1.0, 0.6, 0.3], [0.9, 0.5, 0.2], [0.3, 0.6, 1.0], [0.2, 1.0, 0.5]])   # well-defined PCA frames
     pts = (rng.normal(size=(4, 32, 3)) * axes[:, None]).astype(np.float32)
@@ -362,7 +362,7 @@ def test_register_oracle_reads_a_geometry_contact_head(tmp_path):
     cfg = mm.MatcherConfig(k=6, channels=4, width=8, dim=8, descriptor="fa")
     params = {k: v for k, v in mm.matcher_init(jax.random.PRNGKey(0), cfg).items()
               if k in {"encoder", "proj", "proj_ln", "saliency"}}
-    params["xattn"] = [gc.cross_block_init(jax.random.PRNGKey(3), cfg.dim)]
+    params["xattn"] = gc.cross_blocks_init(jax.random.PRNGKey(3), cfg, 1)
     path = str(tmp_path / "head.npz")
     mm.save_params(path, params, cfg)
     rng = np.random.default_rng(1)

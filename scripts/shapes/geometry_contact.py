@@ -47,24 +47,10 @@ def _labels(batch, radius):
     return pts, mask, losses.contact_labels(gt, mask, radius)
 
 
-def _dense_init(key, c_in, c_out, bias=True):
-    bound = 1.0 / np.sqrt(c_in)
-    kw, kb = jax.random.split(key)
-    p = {"w": jax.random.uniform(kw, (c_in, c_out), jnp.float32, -bound, bound)}
-    if bias:
-        p["b"] = jax.random.uniform(kb, (c_out,), jnp.float32, -bound, bound)
-    return p
-
-
-def cross_block_init(key, d):
-    """One attention block's parameters (width ``d``); its message MLP starts near zero, so the
-    block starts near the identity."""
-    ks = jax.random.split(key, 5)
-    p = {"q": _dense_init(ks[0], d, d, False), "k": _dense_init(ks[1], d, d, False), "v": _dense_init(ks[2], d, d, False),
-         "m1": _dense_init(ks[3], 2 * d, 2 * d), "ln": {"gamma": jnp.ones((2 * d,)), "beta": jnp.zeros((2 * d,))},
-         "m2": _dense_init(ks[4], 2 * d, d)}
-    p["m2"]["w"] = p["m2"]["w"] * 0.1
-    return p
+def cross_blocks_init(key, cfg, n):
+    """``n`` attention blocks of the descriptors' width: the learned matcher's cross-attention
+    blocks as :func:`matcher.matcher_init` makes them (each starts near the identity)."""
+    return mm.matcher_init(key, dataclasses.replace(cfg, layers=n))["cross"]
 
 
 def _layer_norm(x, p, eps=1e-5):
@@ -188,7 +174,7 @@ def main():
     keep = {"encoder", "ppf", "proj", "proj_ln", "saliency"}
     params = {k: v for k, v in params.items() if k in keep}
     if args.cross:
-        params["xattn"] = [cross_block_init(k, args.dim) for k in jax.random.split(jax.random.PRNGKey(args.seed + 1), args.cross)]
+        params["xattn"] = cross_blocks_init(jax.random.PRNGKey(args.seed + 1), cfg, args.cross)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
     opt_state = opt.init(params)
 
